@@ -1,0 +1,13 @@
+# Training patches (spec section 4.2): 4 positive + 4 random 96x96 patches per item, 8 items per batch.
+patch_size: 96
+positives: 4
+randoms: 4
+batch_size: 8
+augment: true
+rotation_range: 0.1
+focal_range: [0.9, 1.1]
+max_outside: 0.25
+photometric: true
+sigma: null          # heatmap Gaussian sigma in heatmap cells; null = 20 / output_stride (official)
+num_workers: 2
+val_max_images: 40   # cap the validation set (full images) to keep per-epoch validation cheap

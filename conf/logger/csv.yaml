@@ -1,0 +1,2 @@
+kind: csv
+save_dir: null    # null: the run directory

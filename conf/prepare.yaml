@@ -1,0 +1,20 @@
+# python src/prepare.py: landmark selection, dense mesh, visibility labels (skips stages already done).
+defaults:
+  - paths: default
+  - scene: synthetic
+  - visibility: mesh
+  - _self_
+seed: 0
+task: prepare
+prepare:
+  sources: [mesh, sfm, sfm_depth]
+  label_quality: true
+  pictures: true
+hydra:
+  job:
+    chdir: false
+  run:
+    dir: outputs/${task}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${task}/${now:%Y-%m-%d_%H-%M-%S.%f}
+    subdir: ${hydra.job.num}_${hydra.job.override_dirname}

@@ -1,0 +1,18 @@
+# Weighted pose estimation (paper section 3.2): prune detections with peak v <= detection_threshold,
+# weights w = v^e, PROSAC with matches sorted by w, then our weighted robust refinement.
+# Every key except the detection_* / window ones is a field of sldstar.localization.solver.SolverConfig.
+detection_threshold: 0.3
+detection_method: window     # window: weighted mean in a window x window patch at the peak (paper); global_centroid: official
+window: 17                   # heatmap cells
+method: prosac               # prosac | poselib (optional package) | official
+weight_exponent: 2.0         # e in w = v^e; 0 = unweighted (paper Table 3)
+ransac_threshold_px: 4.0     # inlier threshold, pixels of the network input image
+ransac_threshold_deg: null   # if set, an angular threshold instead (degrees)
+ransac_iterations: 10000
+confidence: 0.9999
+refine: true
+refine_loss: huber           # huber | cauchy | l2
+refine_scale_px: 2.0
+refine_iterations: 20
+min_detections: 4
+seed: 0

@@ -1,0 +1,40 @@
+# python src/train.py [group=option ...] [key=value ...]
+# Prepares the scene if needed, trains every member of the ensemble, then evaluates the ensemble on the test split.
+defaults:
+  - paths: default
+  - scene: synthetic
+  - visibility: mesh
+  - backbone: tf_efficientnet_lite0
+  - model: sldstar
+  - partition: default
+  - ensemble: 30x2
+  - data: default
+  - optim: official
+  - trainer: cpu
+  - logger: wandb
+  - solver: prosac
+  - _self_
+  - experiment: quickstart
+  - optional ablation: null
+
+seed: 0
+task: train
+evaluate: true          # run the localization evaluation of the whole ensemble after training
+eval_split: test
+resume: true            # a member with a finished checkpoint is skipped, an interrupted one resumes from last.ckpt
+prepare:
+  sources: [mesh, sfm, sfm_depth]   # visibility sources prepare computes (train needs only visibility.source)
+  label_quality: true               # synthetic scenes: precision/recall of each source vs the ground truth
+  pictures: true
+
+hydra:
+  job:
+    chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [ensemble.member, logger, trainer.enable_progress_bar]
+  run:
+    dir: outputs/${task}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${task}/${now:%Y-%m-%d_%H-%M-%S.%f}
+    subdir: ${hydra.job.num}_${hydra.job.override_dirname}

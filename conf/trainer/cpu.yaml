@@ -1,0 +1,11 @@
+# Arguments of lightning.Trainer (anything it accepts can be added here or on the command line).
+accelerator: cpu
+devices: 1
+precision: 32-true
+max_epochs: 4
+max_steps: -1
+limit_train_batches: 1.0
+check_val_every_n_epoch: 1
+log_every_n_steps: 5
+enable_progress_bar: true
+deterministic: false

@@ -1,0 +1,4 @@
+defaults:
+  - cpu
+  - _self_
+fast_dev_run: true

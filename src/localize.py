@@ -1,0 +1,15 @@
+"""`python src/localize.py`: see conf/localize.yaml and the README. All logic lives in sldstar.pipelines.localize."""
+
+import hydra
+from omegaconf import DictConfig
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="localize")
+def main(cfg: DictConfig):
+    from sldstar.pipelines.localize import run
+
+    return run(cfg)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,15 @@
+"""`python src/prepare.py`: see conf/prepare.yaml and the README. All logic lives in sldstar.pipelines.prepare."""
+
+import hydra
+from omegaconf import DictConfig
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="prepare")
+def main(cfg: DictConfig):
+    from sldstar.pipelines.prepare import run
+
+    return run(cfg)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,127 @@
+"""Run every member of an ensemble on images and merge their detections by global landmark id.
+
+Two execution modes (config ``ensemble.inference`` / ``localize.inference``):
+
+- ``sequential``: one member after the other (lowest memory; what the paper times).
+- ``batched``: all members as one computation. Their parameters are stacked with ``torch.func.stack_module_state``
+  and the network is evaluated under ``torch.vmap`` over the member axis, so B images x b members run in one call.
+  Outputs equal the sequential ones (tested).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sldstar.localization.detections import extract_detections
+
+INFERENCE_MODES = ("sequential", "batched")
+
+
+@dataclass
+class EnsembleDetections:
+    """Detections of all members for a batch of images, in global landmark order of ``landmark_ids``.
+
+    peak (B, N) raw peak values v; uv (B, N, 2) sub-pixel positions in network-input pixels; detected (B, N) bool;
+    landmark_ids (N,) global ids of the columns.
+    """
+
+    peak: np.ndarray
+    uv: np.ndarray
+    detected: np.ndarray
+    landmark_ids: np.ndarray
+
+
+class Ensemble:
+    """The trained members of one ensemble folder (see sldstar.pipelines.train), in evaluation mode."""
+
+    def __init__(self, members: list, device: str | torch.device = "cpu"):
+        from sldstar.models.lightning_module import LandmarkDetectorModule  # noqa: F401 (type)
+
+        if not members:
+            raise ValueError("an ensemble needs at least one member")
+        self.device = torch.device(device)
+        self.members = [m.to(self.device).eval() for m in members]
+        strides = {m.output_stride for m in self.members}
+        sizes = {tuple(m.hparams.image_size) for m in self.members}
+        if len(strides) != 1 or len(sizes) != 1:
+            raise ValueError(f"members disagree on output stride {strides} or input size {sizes}")
+        self.output_stride = strides.pop()
+        self.image_size = sizes.pop()  # (width, height)
+        self.landmark_ids = np.concatenate([m.landmark_ids for m in self.members])
+        if len(np.unique(self.landmark_ids)) != len(self.landmark_ids):
+            raise ValueError("ensemble members share landmark ids; parts must be disjoint")
+        self.landmarks_xyz = np.concatenate([m.landmarks_xyz for m in self.members])
+        self._stacked = None
+
+    @classmethod
+    def from_dir(cls, ensemble_dir: str | Path, device="cpu") -> Ensemble:
+        from sldstar.models.lightning_module import LandmarkDetectorModule
+
+        ensemble_dir = Path(ensemble_dir)
+        manifest_path = ensemble_dir / "ensemble.json"
+        if not manifest_path.is_file():
+            raise FileNotFoundError(f"{manifest_path}: not an ensemble folder (no ensemble.json); pass the folder "
+                                    "that `python src/train.py` printed or wrote to <run dir>/ensemble_dir.txt")
+        manifest = json.loads(manifest_path.read_text())
+        members = []
+        for entry in manifest["members"]:
+            ckpt = ensemble_dir / entry["checkpoint"]
+            if not ckpt.is_file():
+                raise FileNotFoundError(f"{ckpt}: member {entry['member']} has no checkpoint (not trained yet?)")
+            members.append(LandmarkDetectorModule.load_from_checkpoint(ckpt, map_location="cpu"))
+        return cls(members, device)
+
+    @property
+    def checkpoint_bytes(self) -> int:
+        """Model storage: fp32 parameters and buffers of all members (what a deployed map needs)."""
+        return sum(sum(t.numel() * t.element_size() for t in (*m.parameters(), *m.buffers())) for m in self.members)
+
+    # --- networks ----------------------------------------------------------------------------
+    @torch.no_grad()
+    def heatmaps(self, images_B3HW: torch.Tensor, mode: str = "sequential") -> list[torch.Tensor]:
+        """Heatmaps of every member: list of (B, L_k, h, w)."""
+        images = images_B3HW.to(self.device)
+        if mode == "sequential":
+            return [m(images) for m in self.members]
+        if mode == "batched":
+            return list(self._batched_forward(images))
+        raise ValueError(f"unknown inference mode {mode!r}; expected one of {INFERENCE_MODES}")
+
+    def _batched_forward(self, images):
+        sizes = {len(m.landmark_ids) for m in self.members}
+        if len(sizes) != 1:  # vmap needs equal shapes; unequal parts fall back to the sequential loop
+            return [m(images) for m in self.members]
+        if self._stacked is None:
+            params, buffers = torch.func.stack_module_state([m.net for m in self.members])
+            base = copy.deepcopy(self.members[0].net).to("meta")
+            self._stacked = (params, buffers, base)
+        params, buffers, base = self._stacked
+
+        def run_one(p, b, x):
+            return torch.func.functional_call(base, (p, b), (x,))
+
+        out = torch.vmap(run_one, in_dims=(0, 0, None))(params, buffers, images)  # (b, B, L, h, w)
+        return out.unbind(0)
+
+    @torch.no_grad()
+    def detect(self, images_B3HW: torch.Tensor, mode: str = "sequential", threshold: float = 0.3,
+               window: int = 17, method: str = "window") -> EnsembleDetections:
+        """Detections of every landmark of every member, merged in global-id order of the members' parts."""
+        return self.detect_heatmaps(self.heatmaps(images_B3HW, mode), threshold, window, method)
+
+    def detect_heatmaps(self, heatmaps: list[torch.Tensor], threshold: float = 0.3, window: int = 17,
+                        method: str = "window") -> EnsembleDetections:
+        peaks, uvs, detected = [], [], []
+        for heat in heatmaps:
+            det = extract_detections(heat, self.output_stride, threshold=threshold, window=window, method=method)
+            peaks.append(det.peak.float().cpu())
+            uvs.append(det.uv.float().cpu())
+            detected.append(det.detected.cpu())
+        return EnsembleDetections(torch.cat(peaks, 1).numpy(), torch.cat(uvs, 1).numpy(),
+                                  torch.cat(detected, 1).numpy(), self.landmark_ids)

@@ -1,0 +1,159 @@
+"""The LightningModule that trains one ensemble member (one detector for one part of the landmarks).
+
+Loss and optimiser follow the official recipe (spec section 6) by default: the SUM of squared heatmap errors over
+every map that is not masked (maps of landmarks inside the patch but labelled not visible are excluded), AdamW
+(lr 1e-3, eps 1e-4, weight decay 0.01), StepLR 40 epochs x 0.5 down to 5e-5. Validation runs the detector on full
+val images and reports the official selection metric, the median bearing angular error of the detections
+(``val/median_angular_error_deg``), plus detection rates; the best checkpoint is chosen on the former.
+
+A checkpoint holds everything needed to use it alone (``LandmarkDetectorModule.load_from_checkpoint(path)``):
+the network hyper-parameters, the global landmark ids of its channels and their 3D coordinates, the input size,
+the output stride and the detection settings.
+"""
+
+from __future__ import annotations
+
+
+import lightning as L
+import numpy as np
+import torch
+
+from sldstar.localization.detections import extract_detections
+from sldstar.models import build_detector
+
+
+class LandmarkDetectorModule(L.LightningModule):
+    """One SLD / SLD* detector for ``landmark_ids`` (global ids; channel j detects ``landmark_ids[j]``).
+
+    Args:
+        model: keyword arguments of :func:`sldstar.models.build_detector` except ``num_landmarks``
+            (architecture, backbone, output_stride, branch_channels, dilations, ...).
+        landmark_ids: (L,) global landmark ids, in channel order.
+        landmarks_xyz: (L, 3) world coordinates of those landmarks in metres.
+        image_size: (width, height) of the network input in pixels (e.g. 640 x 352).
+        optim: lr, betas, eps, weight_decay, lr_step_epochs, lr_gamma, min_lr, loss_reduction ('sum' | 'mean'),
+            grad_spike_threshold (skip a step whose largest |gradient| exceeds it, after the first epoch).
+        detection: threshold (on the raw peak v), window (cells), method ('window' | 'global_centroid').
+        scene: free-form description of the scene it was trained on (name, landmark file), for provenance.
+    """
+
+    def __init__(self, model: dict, landmark_ids, landmarks_xyz, image_size, optim: dict | None = None,
+                 detection: dict | None = None, scene: dict | None = None):
+        super().__init__()
+        landmark_ids = [int(i) for i in landmark_ids]
+        landmarks_xyz = np.asarray(landmarks_xyz, dtype=np.float64).reshape(-1, 3).tolist()
+        if len(landmark_ids) != len(landmarks_xyz):
+            raise ValueError(f"{len(landmark_ids)} landmark ids but {len(landmarks_xyz)} landmark coordinates")
+        optim = {**DEFAULT_OPTIM, **(optim or {})}
+        detection = {**DEFAULT_DETECTION, **(detection or {})}
+        self.save_hyperparameters({"model": dict(model), "landmark_ids": landmark_ids, "landmarks_xyz": landmarks_xyz,
+                                   "image_size": [int(s) for s in image_size], "optim": optim,
+                                   "detection": detection, "scene": dict(scene or {})})
+        self.net = build_detector(num_landmarks=len(landmark_ids), **model)
+        self.output_stride = int(self.net.output_stride)
+        self._val_errors: list[torch.Tensor] = []
+        self._val_counts = torch.zeros(4, dtype=torch.long)
+        self.skipped_steps = 0
+
+    # --- inference ---------------------------------------------------------------------------
+    def forward(self, images_B3HW: torch.Tensor) -> torch.Tensor:
+        """Images (B, 3, H, W) float in [0, 1] -> heatmaps (B, L, H/ds, W/ds)."""
+        return self.net(images_B3HW)
+
+    @property
+    def landmark_ids(self) -> np.ndarray:
+        return np.asarray(self.hparams.landmark_ids, dtype=np.int64)
+
+    @property
+    def landmarks_xyz(self) -> np.ndarray:
+        return np.asarray(self.hparams.landmarks_xyz, dtype=np.float64)
+
+    # --- training ----------------------------------------------------------------------------
+    def heatmap_loss(self, pred_PLhw, target_PLhw, mask_PL) -> torch.Tensor:
+        """Squared error over all pixels of the unmasked maps; summed (official) or averaged over them."""
+        sq = (pred_PLhw.float() - target_PLhw.float()).square() * mask_PL[..., None, None].float()
+        if self.hparams.optim["loss_reduction"] == "sum":
+            return sq.sum()
+        denom = mask_PL.float().sum() * pred_PLhw.shape[-1] * pred_PLhw.shape[-2]
+        return sq.sum() / denom.clamp(min=1.0)
+
+    def training_step(self, batch, batch_idx):
+        pred = self(batch["image"])
+        loss = self.heatmap_loss(pred, batch["heatmap"], batch["mask"])
+        self.log("train/loss", loss, prog_bar=True, batch_size=batch["image"].shape[0])
+        return loss
+
+    def on_before_optimizer_step(self, optimizer):
+        # The official code reloads the best weights on a gradient spike but keeps the optimiser state; we skip
+        # the step instead (same protection, no stale optimiser moments).
+        threshold = self.hparams.optim.get("grad_spike_threshold")
+        if threshold is None or self.current_epoch == 0:
+            return
+        grads = [p.grad.detach().abs().max() for p in self.parameters() if p.grad is not None]
+        if grads and torch.stack(grads).max() > threshold:
+            optimizer.zero_grad(set_to_none=True)
+            self.skipped_steps += 1
+            self.log("train/skipped_steps", float(self.skipped_steps))
+
+    def configure_optimizers(self):
+        o = self.hparams.optim
+        opt = torch.optim.AdamW(self.parameters(), lr=o["lr"], betas=tuple(o["betas"]), eps=o["eps"],
+                                weight_decay=o["weight_decay"])
+        floor = o["min_lr"] / o["lr"]
+
+        def factor(epoch: int) -> float:
+            return max(o["lr_gamma"] ** (epoch // o["lr_step_epochs"]), min(1.0, floor))
+
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
+
+    # --- validation --------------------------------------------------------------------------
+    def on_validation_epoch_start(self):
+        self._val_errors = []
+        self._val_counts = torch.zeros(4, dtype=torch.long)
+
+    def validation_step(self, batch, batch_idx):
+        heat = self(batch["image"])
+        d = self.hparams.detection
+        det = extract_detections(heat, self.output_stride, threshold=d["threshold"], window=d["window"],
+                                 method=d["method"])
+        errors, counts = detection_bearing_errors(det.uv, det.detected, batch["K"], batch["landmarks_cam"],
+                                                  batch["visibility"])
+        self._val_errors.append(errors.cpu())
+        self._val_counts += counts.cpu()
+
+    def on_validation_epoch_end(self):
+        errors = torch.cat(self._val_errors) if self._val_errors else torch.zeros(0)
+        median = float(errors.median()) if errors.numel() else 180.0
+        visible, detected_visible, outside, detected_outside = (int(c) for c in self._val_counts)
+        self.log_dict({
+            "val/median_angular_error_deg": median,
+            "val/detection_rate": detected_visible / max(visible, 1),
+            "val/false_detection_rate": detected_outside / max(outside, 1),
+            "val/num_detections": float(errors.numel()),
+        }, prog_bar=True)
+
+
+def detection_bearing_errors(uv_BL2, detected_BL, K_B33, landmarks_cam_BL3, visibility_BL):
+    """Angles (degrees) between detected bearings and true landmark directions, over detections of landmarks
+    that are inside the image (visibility value > 0), and counts [visible, detected & visible, outside,
+    detected & outside] for detection rates.
+    """
+    ones = torch.ones_like(uv_BL2[..., :1])
+    pix = torch.cat([uv_BL2.to(K_B33.dtype), ones.to(K_B33.dtype)], dim=-1)  # (B, L, 3)
+    rays = torch.einsum("bij,blj->bli", torch.linalg.inv(K_B33), pix)
+    cos = torch.nn.functional.cosine_similarity(rays, landmarks_cam_BL3.to(rays.dtype), dim=-1)
+    angles = torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0)))
+    inside = visibility_BL > 0
+    visible = visibility_BL >= 1.0
+    use = detected_BL & inside
+    counts = torch.stack([visible.sum(), (detected_BL & visible).sum(), (~inside).sum(),
+                          (detected_BL & ~inside).sum()])
+    return angles[use], counts
+
+
+DEFAULT_OPTIM = {"lr": 1e-3, "betas": [0.9, 0.999], "eps": 1e-4, "weight_decay": 0.01, "lr_step_epochs": 40,
+                 "lr_gamma": 0.5, "min_lr": 5e-5, "loss_reduction": "sum", "grad_spike_threshold": 1e4}
+DEFAULT_DETECTION = {"threshold": 0.3, "window": 17, "method": "window"}
+
+__all__ = ["LandmarkDetectorModule", "detection_bearing_errors"]

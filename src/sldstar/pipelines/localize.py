@@ -1,0 +1,226 @@
+"""Evaluation of a trained ensemble (``python src/localize.py run_dir=...``; also the end of ``src/train.py``).
+
+Per image: members -> heatmap detections (peak v, sub-pixel uv) -> prune v <= threshold -> weights w = v^e ->
+PROSAC + weighted refinement -> cam_from_world -> errors against the ground-truth pose.
+
+Outputs in the output folder (the Hydra run dir):
+
+- ``metrics.json``: the keys of sldstar.evaluation.metrics (recall as a fraction, medians, detection errors) plus
+  ``time_network_s`` / ``time_detection_s`` / ``time_solver_s`` (median per image), ``model_size_mb`` (fp32
+  weights of all members), ``checkpoint_size_mb`` (files on disk), ``peak_memory_mb``, ``predictions_cached``.
+- ``poses.txt``: one line per image, columns documented in its header and in the README.
+
+Detections are cached in ``<ensemble>/predictions/<split>-<hash>.npz``, keyed by the checkpoints (size and mtime),
+the images and the detection settings; a solver-only change (weight exponent, thresholds) re-solves from the cache
+without running the networks.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import resource
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from sldstar.io_utils import atomic_path, atomic_write_text, config_hash
+from sldstar.pipelines.artifacts import fingerprint
+
+log = logging.getLogger(__name__)
+
+DETECTION_KEYS = ("detection_threshold", "detection_method", "window")
+POSES_HEADER = ("# image_name success rot_err_deg trans_err_m num_detections num_inliers "
+                "qw qx qy qz tx ty tz  (estimated cam_from_world; NaN on failure)")
+
+
+def solver_config(solver_cfg):
+    """SolverConfig from the solver config group (every key except the detection ones)."""
+    from sldstar.localization.solver import SolverConfig
+
+    d = OmegaConf.to_container(solver_cfg, resolve=True) if isinstance(solver_cfg, DictConfig) else dict(solver_cfg)
+    cfg = SolverConfig(**{k: v for k, v in d.items() if k not in DETECTION_KEYS})
+    cfg.validate()
+    return cfg, {k: d[k] for k in DETECTION_KEYS}
+
+
+def resolve_device(device: str) -> str:
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return device
+
+
+def _rotmat_to_quat(R):
+    from scipy.spatial.transform import Rotation
+
+    if not np.all(np.isfinite(R)):
+        return np.full(4, np.nan)
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    return np.array([w, x, y, z])
+
+
+def predict(ensemble, ensemble_dir: Path, scene, frame_ids: np.ndarray, detection: dict, inference: str,
+            downsample: int, use_cache: bool = True, progress: bool = True) -> dict:
+    """Detections of the ensemble on the given frames (cached). Returns arrays peak (n,N), uv (n,N,2),
+    detected (n,N), K (n,3,3) at network resolution, time_network (n,), time_detection (n,)."""
+    from tqdm import tqdm
+
+    from sldstar.data.image_cache import load_resized_image, training_intrinsics
+
+    ckpts = sorted(ensemble_dir.glob("member_*/best.ckpt"))
+    key = {"checkpoints": fingerprint(ckpts), "frames": [scene.image_names[i] for i in frame_ids],
+           "detection": detection, "downsample": downsample, "scene": str(scene.scene_dir)}
+    cache = ensemble_dir / "predictions" / f"{config_hash(key)}.npz"
+    if use_cache and cache.exists():
+        with np.load(cache) as z:
+            out = {k: z[k] for k in z.files}
+        out["cached"] = True
+        return out
+    n, N = len(frame_ids), len(ensemble.landmark_ids)
+    out = {"peak": np.zeros((n, N), np.float32), "uv": np.zeros((n, N, 2), np.float32),
+           "detected": np.zeros((n, N), bool), "K": np.zeros((n, 3, 3)), "time_network": np.zeros(n),
+           "time_detection": np.zeros(n)}
+    sync = torch.cuda.synchronize if ensemble.device.type == "cuda" else (lambda: None)
+    for row, j in enumerate(tqdm(frame_ids, desc="localize: networks", disable=not progress)):
+        frame = scene.frames[j]
+        K, size = training_intrinsics(frame, downsample)
+        if tuple(size) != tuple(ensemble.image_size):
+            raise ValueError(f"{frame.name}: network input would be {size}, but the ensemble was trained at "
+                             f"{tuple(ensemble.image_size)}; use the scene.image_downsample it was trained with")
+        img = load_resized_image(scene.image_path(frame.name), (frame.width, frame.height), size)
+        x = torch.from_numpy(img).permute(2, 0, 1)[None].float().div(255.0)
+        sync()
+        t0 = time.perf_counter()
+        heat = ensemble.heatmaps(x, inference)
+        sync()
+        t1 = time.perf_counter()
+        det = ensemble.detect_heatmaps(heat, detection["detection_threshold"], detection["window"],
+                                       detection["detection_method"])
+        t2 = time.perf_counter()
+        out["peak"][row], out["uv"][row], out["detected"][row] = det.peak[0], det.uv[0], det.detected[0]
+        out["K"][row], out["time_network"][row], out["time_detection"][row] = K, t1 - t0, t2 - t1
+    with atomic_path(cache) as tmp:
+        np.savez(tmp, **out)
+    out["cached"] = False
+    return out
+
+
+def evaluate_ensemble(ensemble_dir, split: str = "test", solver_cfg=None, inference: str = "sequential",
+                      out_dir=None, device: str = "auto", max_images: int | None = None, use_cache: bool = True,
+                      logger=None, progress: bool = True) -> dict:
+    """Localize every image of ``split`` with the ensemble in ``ensemble_dir``; write metrics.json and poses.txt."""
+    from sldstar.evaluation.metrics import detection_metrics, localization_metrics, pose_errors
+    from sldstar.geometry import project
+    from sldstar.localization.detections import detection_weights
+    from sldstar.localization.ensemble import Ensemble
+    from sldstar.localization.solver import solve_pose
+    from sldstar.scene.indoor6 import Indoor6Scene
+
+    ensemble_dir = Path(ensemble_dir)
+    out_dir = Path(out_dir or ensemble_dir)
+    if solver_cfg is None:
+        solver_cfg = OmegaConf.load(Path(__file__).parents[3] / "conf" / "solver" / "prosac.yaml")
+    cfg, detection = solver_config(solver_cfg)
+    manifest = json.loads((ensemble_dir / "ensemble.json").read_text())
+    scene = Indoor6Scene(manifest["scene"]["root"], manifest["scene"]["name"])
+    downsample = int(manifest["scene"]["image_downsample"])
+    frame_ids = scene.split_indices(split)
+    if max_images:
+        frame_ids = frame_ids[:max_images]
+    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    ensemble = Ensemble.from_dir(ensemble_dir, resolve_device(device))
+    if ensemble.device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    pred = predict(ensemble, ensemble_dir, scene, frame_ids, detection, inference, downsample, use_cache, progress)
+    ids, xyz_all = ensemble.landmark_ids, ensemble.landmarks_xyz
+    n = len(frame_ids)
+    R_est, t_est = np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan)
+    success = np.zeros(n, bool)
+    num_det, num_inl, t_solve = np.zeros(n, int), np.zeros(n, int), np.zeros(n)
+    det_uv, det_gt_uv, det_cam, det_K, det_ids = [], [], [], [], []
+    for row, j in enumerate(frame_ids):
+        frame = scene.frames[j]
+        mask = pred["detected"][row]
+        uv, xyz, peak = pred["uv"][row][mask].astype(np.float64), xyz_all[mask], pred["peak"][row][mask]
+        num_det[row] = mask.sum()
+        t0 = time.perf_counter()
+        res = solve_pose(uv, xyz, pred["K"][row], detection_weights(peak, cfg.weight_exponent), cfg)
+        t_solve[row] = time.perf_counter() - t0
+        success[row], num_inl[row] = res.success, res.num_inliers
+        if res.success:
+            R_est[row], t_est[row] = res.R, res.t
+        gt_uv, _ = project(xyz, frame.R, frame.t, pred["K"][row])
+        det_uv.append(uv), det_gt_uv.append(gt_uv), det_ids.append(ids[mask])
+        det_cam.append(xyz @ frame.R.T + frame.t), det_K.append(np.repeat(pred["K"][row][None], len(uv), 0))
+    R_gt, t_gt = scene.poses(frame_ids)
+    rot_err, trans_err = pose_errors(R_est, t_est, R_gt, t_gt, success)
+    metrics = localization_metrics(rot_err, trans_err)
+    metrics.update(detection_metrics(np.concatenate(det_uv), np.concatenate(det_gt_uv), np.concatenate(det_cam),
+                                     np.concatenate(det_K), np.concatenate(det_ids), num_det))
+    peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    ckpt_mb = sum(p.stat().st_size for p in ensemble_dir.glob("member_*/best.ckpt")) / 2**20
+    metrics.update({
+        "split": split, "num_members": len(ensemble.members), "num_landmarks": int(len(ids)),
+        "inference": inference, "device": str(ensemble.device),
+        "time_network_s": float(np.median(pred["time_network"])),
+        "time_detection_s": float(np.median(pred["time_detection"])),
+        "time_solver_s": float(np.median(t_solve)),
+        "time_per_image_s": float(np.median(pred["time_network"] + pred["time_detection"] + t_solve)),
+        "model_size_mb": ensemble.checkpoint_bytes / 2**20, "checkpoint_size_mb": ckpt_mb,
+        "peak_memory_mb": (torch.cuda.max_memory_allocated() / 2**20 if ensemble.device.type == "cuda"
+                           else peak_rss_mb),
+        "peak_memory_kind": "cuda_max_allocated" if ensemble.device.type == "cuda" else "process_max_rss",
+        "process_rss_before_mb": rss_before / 1024.0,
+        "predictions_cached": bool(pred["cached"]),
+        "solver": {**OmegaConf.to_container(OmegaConf.create(dict(cfg.__dict__))), **detection},
+        "ensemble_dir": str(ensemble_dir),
+    })
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out_dir / "metrics.json", json.dumps(metrics, indent=1, default=float))
+    lines = [POSES_HEADER]
+    for row, j in enumerate(frame_ids):
+        q, tt = _rotmat_to_quat(R_est[row]), t_est[row]
+        lines.append(f"{scene.image_names[j]} {int(success[row])} {rot_err[row]:.4f} {trans_err[row]:.4f} "
+                     f"{num_det[row]} {num_inl[row]} " + " ".join(f"{v:.8f}" for v in (*q, *tt)))
+    atomic_write_text(out_dir / "poses.txt", "\n".join(lines) + "\n")
+    print(metrics_table(scene.name, metrics))
+    if logger is not None:
+        logger.log_metrics({f"test/{k}": v for k, v in metrics.items() if isinstance(v, int | float)})
+    return metrics
+
+
+def metrics_table(scene_name: str, m: dict) -> str:
+    """The official console table (spec 7, 'Outputs'), plus timing."""
+    head = ("| scene | median trans (cm) | median rot (deg) | 1cm1deg | 2cm2deg | 5cm5deg | 10cm10deg | 5deg | "
+            "median px err | median ang err (deg) | detections/img | time/img (s) |")
+    sep = "|" + "---|" * 12
+    row = (f"| {scene_name} | {m['median_trans_err_cm']:.4g} | {m['median_rot_err_deg']:.4g} | "
+           f"{m['recall_1cm_1deg']:.2%} | {m['recall_2cm_2deg']:.2%} | {m['recall_5cm_5deg']:.2%} | "
+           f"{m['recall_10cm_10deg']:.2%} | {m['recall_5deg']:.2%} | {m.get('median_pixel_error', float('nan')):.4g} | "
+           f"{m.get('median_angular_error_deg', float('nan')):.4g} | {m.get('detections_per_image', float('nan')):.1f} | "
+           f"{m['time_per_image_s']:.3f} |")
+    return "\n".join([head, sep, row])
+
+
+def find_ensemble_dir(run_dir) -> Path:
+    """Accept an ensemble folder or a training run folder (which records its ensemble in ensemble_dir.txt)."""
+    run_dir = Path(run_dir)
+    if (run_dir / "ensemble.json").is_file():
+        return run_dir
+    pointer = run_dir / "ensemble_dir.txt"
+    if pointer.is_file():
+        return Path(pointer.read_text().strip())
+    raise FileNotFoundError(f"{run_dir}: neither an ensemble folder (ensemble.json) nor a training run "
+                            "(ensemble_dir.txt)")
+
+
+def run(cfg: DictConfig) -> float:
+    from sldstar.pipelines.train import _hydra_run_dir
+
+    metrics = evaluate_ensemble(find_ensemble_dir(cfg.run_dir), split=cfg.split, solver_cfg=cfg.solver,
+                                inference=cfg.inference, out_dir=Path(_hydra_run_dir()), device=cfg.device,
+                                max_images=cfg.max_images)
+    return metrics["recall_5cm_5deg"]

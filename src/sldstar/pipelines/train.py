@@ -1,0 +1,203 @@
+"""Training of an ensemble (``python src/train.py``): prepare -> partition -> one detector per part -> evaluate.
+
+The ensemble lives in ``<models_dir>/<scene>/<name>-<hash>/`` where the hash covers every setting that changes the
+trained networks (scene, landmarks, labels, model, partition, ensemble size, data, optimiser, epochs, seed) and
+nothing else (not the member index, logger or solver). So
+
+- ``ensemble.member=k`` jobs of one sweep (``-m ensemble.member='range(0,8)'``) all write into the same ensemble,
+  each its own ``member_<k>/``, and whichever job finds every member finished runs the evaluation;
+- a rerun of the same config skips finished members and resumes an interrupted one from its ``last.ckpt``.
+
+``ensemble.json`` in that folder lists the members (landmark ids, checkpoint), ``config.yaml`` the resolved config.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+
+from sldstar.io_utils import atomic_write_text, config_hash
+from sldstar.pipelines.prepare import PreparedScene, prepare_from_config
+
+log = logging.getLogger(__name__)
+
+BEST_CKPT = "best.ckpt"
+
+
+def _plain(cfg):
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+def ensemble_key(cfg: DictConfig, prepared: PreparedScene) -> dict:
+    """Everything that changes the trained networks (see the module docstring)."""
+    trainer = {k: v for k, v in _plain(cfg.trainer).items()
+               if k in ("max_epochs", "max_steps", "limit_train_batches", "precision")}
+    return {"scene": {"name": cfg.scene.name, "kind": cfg.scene.kind, "downsample": cfg.scene.image_downsample,
+                      "landmarks": prepared.landmarks_path.name},
+            "visibility": {"source": cfg.visibility.source, "params": _plain(cfg.visibility.params),
+                           "file": prepared.visibility_paths.get(cfg.visibility.source, Path("")).name},
+            "backbone": _plain(cfg.backbone), "model": _plain(cfg.model), "partition": _plain(cfg.partition),
+            "ensemble": [cfg.ensemble.landmarks_per_member, cfg.ensemble.num_members], "data": _plain(cfg.data),
+            "optim": _plain(cfg.optim), "trainer": trainer, "seed": cfg.seed}
+
+
+def ensemble_dir(cfg: DictConfig, prepared: PreparedScene) -> Path:
+    name = f"{cfg.model.architecture}-{cfg.ensemble.name}-{cfg.partition.criterion}-{cfg.visibility.source}"
+    return Path(cfg.paths.models_dir) / cfg.scene.name / f"{name}-{config_hash(ensemble_key(cfg, prepared))[:8]}"
+
+
+def model_kwargs(cfg: DictConfig) -> dict:
+    """Keyword arguments of sldstar.models.build_detector from the model and backbone groups."""
+    m = {k: v for k, v in _plain(cfg.model).items()}
+    b = _plain(cfg.backbone)
+    m.update({"backbone": b["name"], "pretrained": b.get("pretrained", False),
+              "stride_mode": b.get("stride_mode", "surgery")})
+    return m
+
+
+def make_logger(cfg: DictConfig, run_dir: Path, group: str, name: str):
+    kind = cfg.logger.kind
+    if kind == "csv":
+        from lightning.pytorch.loggers import CSVLogger
+
+        return CSVLogger(save_dir=cfg.logger.save_dir or str(run_dir), name=name)
+    if kind == "wandb":
+        from lightning.pytorch.loggers import WandbLogger
+
+        mode = cfg.logger.mode
+        if mode == "auto":
+            mode = "online" if (os.environ.get("WANDB_API_KEY") or _netrc_has_wandb()) else "offline"
+        if os.environ.get("WANDB_MODE"):
+            mode = os.environ["WANDB_MODE"]
+        Path(cfg.logger.save_dir).mkdir(parents=True, exist_ok=True)
+        return WandbLogger(project=cfg.logger.project, save_dir=cfg.logger.save_dir, group=group, name=name,
+                           job_type="member", offline=(mode != "online"), config=_plain(cfg))
+    if kind in (None, "none"):
+        return False
+    raise ValueError(f"unknown logger.kind {kind!r}; expected wandb, csv or none")
+
+
+def _netrc_has_wandb() -> bool:
+    netrc = Path.home() / ".netrc"
+    return netrc.exists() and "api.wandb.ai" in netrc.read_text(errors="ignore")
+
+
+def train_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarray, member: int,
+                 landmark_ids: np.ndarray, out_dir: Path, run_dir: Path) -> Path:
+    """Train (or resume, or skip if finished) one member; returns its best checkpoint."""
+    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+
+    from sldstar.data.datamodule import LandmarkDataModule
+    from sldstar.models.lightning_module import LandmarkDetectorModule
+
+    member_dir = out_dir / f"member_{member}"
+    best = member_dir / BEST_CKPT
+    done = member_dir / "done.json"
+    if done.exists() and best.exists() and cfg.resume:
+        log.info("member %d already trained: %s", member, best)
+        return best
+    landmarks = prepared.landmarks
+    dm_args = _plain(cfg.data)
+    datamodule = LandmarkDataModule(
+        scene_root=str(prepared.scene.root), scene_name=prepared.scene.name, landmark_ids=landmark_ids,
+        landmarks_xyz=landmarks, visibility=visibility, image_downsample=cfg.scene.image_downsample,
+        output_stride=int(cfg.model.output_stride), cache_dir=cfg.paths.cache_dir, seed=cfg.seed + member,
+        **dm_args)
+    datamodule.setup("fit")
+    module = LandmarkDetectorModule(
+        model=model_kwargs(cfg), landmark_ids=landmark_ids, landmarks_xyz=landmarks[landmark_ids],
+        image_size=datamodule.image_size, optim=_plain(cfg.optim),
+        detection={"threshold": cfg.solver.detection_threshold, "window": cfg.solver.window,
+                   "method": cfg.solver.detection_method},
+        scene={"name": prepared.scene.name, "root": str(prepared.scene.root),
+               "landmarks": prepared.landmarks_path.name, "visibility": cfg.visibility.source, "member": member})
+    checkpoint = ModelCheckpoint(dirpath=member_dir, filename="best", monitor="val/median_angular_error_deg",
+                                 mode="min", save_last=True, save_top_k=1, auto_insert_metric_name=False)
+    group = out_dir.name
+    logger = make_logger(cfg, run_dir, group=group, name=f"{group}-m{member}")
+    callbacks = [checkpoint]
+    if logger:
+        callbacks.append(LearningRateMonitor(logging_interval="epoch"))
+    trainer = L.Trainer(default_root_dir=str(member_dir), logger=logger, callbacks=callbacks,
+                        **_plain(cfg.trainer))
+    last = member_dir / "last.ckpt"
+    trainer.fit(module, datamodule=datamodule, ckpt_path=str(last) if (last.exists() and cfg.resume) else None)
+    if not best.exists():  # e.g. fast_dev_run: no checkpoint callback runs; keep the weights anyway
+        trainer.save_checkpoint(best)
+    atomic_write_text(done, json.dumps({"best": str(best), "best_score": _score(checkpoint)}))
+    if logger and hasattr(logger, "experiment") and cfg.logger.kind == "wandb":
+        import wandb
+
+        wandb.finish()
+    return best
+
+
+def _score(checkpoint) -> float | None:
+    s = checkpoint.best_model_score
+    return None if s is None else float(s)
+
+
+def write_manifest(out_dir: Path, cfg: DictConfig, prepared: PreparedScene, parts: list[np.ndarray]) -> None:
+    manifest = {
+        "scene": {"root": str(prepared.scene.root), "name": prepared.scene.name,
+                  "landmarks": str(prepared.landmarks_path), "image_downsample": cfg.scene.image_downsample},
+        "ensemble": cfg.ensemble.name, "partition": cfg.partition.criterion,
+        "members": [{"member": k, "landmark_ids": ids.tolist(), "checkpoint": f"member_{k}/{BEST_CKPT}"}
+                    for k, ids in enumerate(parts)],
+    }
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out_dir / "ensemble.json", json.dumps(manifest, indent=1))
+    atomic_write_text(out_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+
+
+def members_finished(out_dir: Path, num_members: int) -> bool:
+    return all((out_dir / f"member_{k}" / "done.json").exists() for k in range(num_members))
+
+
+def run(cfg: DictConfig):
+    """Hydra entry: returns the ensemble's recall at 5 cm / 5 deg (for sweepers), or None if not evaluated."""
+    from sldstar.landmarks.partition import partition_landmarks
+
+    L.seed_everything(cfg.seed, workers=True)
+    run_dir = Path(_hydra_run_dir())
+    prepared = prepare_from_config(cfg)
+    a, b = int(cfg.ensemble.landmarks_per_member), int(cfg.ensemble.num_members)
+    if a * b > prepared.num_landmarks:
+        raise ValueError(f"ensemble {cfg.ensemble.name} needs {a * b} landmarks but the scene's landmark set has "
+                         f"{prepared.num_landmarks}; raise scene.num_landmarks")
+    landmarks = prepared.landmarks
+    visibility = prepared.visibility(cfg.visibility.source)
+    parts = partition_landmarks(landmarks[: a * b], b, cfg.partition.criterion, seed=cfg.partition.seed)
+    out_dir = ensemble_dir(cfg, prepared)
+    write_manifest(out_dir, cfg, prepared, parts)
+    atomic_write_text(run_dir / "ensemble_dir.txt", f"{out_dir}\n")
+    members = range(b) if cfg.ensemble.member is None else [int(cfg.ensemble.member)]
+    for k in members:
+        if not 0 <= k < b:
+            raise ValueError(f"ensemble.member={k} is out of range for {b} members")
+        train_member(cfg, prepared, visibility, k, np.asarray(parts[k]), out_dir, run_dir)
+    if not cfg.evaluate:
+        return None
+    if not members_finished(out_dir, b):
+        log.info("ensemble not complete yet (%s); evaluation left to the job that finishes last", out_dir)
+        return None
+    from sldstar.pipelines.localize import evaluate_ensemble
+
+    metrics = evaluate_ensemble(out_dir, split=cfg.eval_split, solver_cfg=cfg.solver,
+                                inference=cfg.ensemble.inference, out_dir=run_dir)
+    return metrics["recall_5cm_5deg"]
+
+
+def _hydra_run_dir() -> str:
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return HydraConfig.get().runtime.output_dir
+    except (ImportError, ValueError):
+        return os.getcwd()

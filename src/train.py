@@ -1,0 +1,15 @@
+"""`python src/train.py`: see conf/train.yaml and the README. All logic lives in sldstar.pipelines.train."""
+
+import hydra
+from omegaconf import DictConfig
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="train")
+def main(cfg: DictConfig):
+    from sldstar.pipelines.train import run
+
+    return run(cfg)
+
+
+if __name__ == "__main__":
+    main()
