@@ -15,6 +15,7 @@ defaults:
   - solver: prosac
   - _self_
   - experiment: quickstart
+  - optional architecture: null
   - optional ablation: null
 
 seed: 0

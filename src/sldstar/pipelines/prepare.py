@@ -79,7 +79,8 @@ class PreparedScene:
 
     def visibility(self, source: str) -> np.ndarray:
         if source not in self.visibility_paths:
-            raise ValueError(f"visibility source {source!r} was not prepared; prepared: {sorted(self.visibility_paths)}")
+            prepared = sorted(self.visibility_paths)
+            raise ValueError(f"visibility source {source!r} was not prepared; prepared: {prepared}")
         return read_visibility(self.visibility_paths[source], shape=(self.num_landmarks, self.scene.num_images))
 
 

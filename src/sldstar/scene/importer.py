@@ -30,6 +30,7 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
+from sldstar.io_utils import atomic_write_text
 from sldstar.scene import colmap
 from sldstar.scene.indoor6 import (
     Indoor6Scene,
@@ -39,7 +40,6 @@ from sldstar.scene.indoor6 import (
     write_pose,
     write_split,
 )
-from sldstar.io_utils import atomic_write_text
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,8 @@
+# @package _global_
+# Paper section 3.4: partition criteria at equal ensemble size (quick CPU variant: the quickstart experiment).
+# Same as: python src/train.py -m partition=default,random,kmeans,fps
+hydra:
+  mode: MULTIRUN
+  sweeper:
+    params:
+      partition: default,random,kmeans,fps

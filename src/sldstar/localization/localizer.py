@@ -1,0 +1,126 @@
+"""A Python API to localize images with a trained ensemble, without Hydra.
+
+    from sldstar.localization.localizer import Localizer
+    loc = Localizer.from_run("outputs/train/2026-12-13_15-00-00")     # or an ensemble folder
+    result = loc.localize(image_rgb_uint8, K)                            # K of that image, in its pixels
+    result.R, result.t, result.success, result.inliers, result.timings
+    loc.draw(image, K, result, "detections.png")                        # the paper's Fig. 6
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+from sldstar.geometry import scale_intrinsics
+from sldstar.localization.detections import detection_weights
+from sldstar.localization.ensemble import Ensemble
+from sldstar.localization.solver import SolverConfig, solve_pose
+
+
+@dataclass
+class LocalizationResult:
+    """Pose of one query image (cam_from_world, metres) and what produced it.
+
+    uv (D, 2) detections in the pixels of the image passed in; landmark_ids (D,) their global ids;
+    xyz (D, 3) their world coordinates;
+    weights (D,) v^e; inliers (D,) bool; timings in seconds: network, detection, solver.
+    """
+
+    success: bool
+    R: np.ndarray
+    t: np.ndarray
+    uv: np.ndarray
+    landmark_ids: np.ndarray
+    xyz: np.ndarray
+    weights: np.ndarray
+    inliers: np.ndarray
+    reason: str = ""
+    timings: dict = field(default_factory=dict)
+
+
+class Localizer:
+    """Ensemble + detection settings + solver, applied to one image at a time."""
+
+    def __init__(self, ensemble: Ensemble, solver: SolverConfig | None = None, detection_threshold: float = 0.3,
+                 window: int = 17, detection_method: str = "window", inference: str = "sequential"):
+        self.ensemble = ensemble
+        self.solver = solver or SolverConfig()
+        self.solver.validate()
+        self.detection = {"threshold": detection_threshold, "window": window, "method": detection_method}
+        self.inference = inference
+
+    @classmethod
+    def from_run(cls, run_dir: str | Path, device: str = "cpu", **kwargs) -> Localizer:
+        from sldstar.pipelines.localize import find_ensemble_dir
+
+        return cls(Ensemble.from_dir(find_ensemble_dir(run_dir), device), **kwargs)
+
+    def _network_input(self, image_HW3: np.ndarray, K: np.ndarray):
+        """Stretch to the training input size (PIL bilinear, as in training) and scale K per axis."""
+        height, width = image_HW3.shape[:2]
+        size = tuple(self.ensemble.image_size)
+        img = Image.fromarray(np.asarray(image_HW3, dtype=np.uint8))
+        if img.size != size:
+            img = img.resize(size, resample=Image.BILINEAR)
+        sx, sy = size[0] / width, size[1] / height
+        x = torch.from_numpy(np.asarray(img)).permute(2, 0, 1)[None].float().div(255.0)
+        return x, scale_intrinsics(K, sx, sy), (sx, sy)
+
+    def localize(self, image_HW3: np.ndarray, K: np.ndarray) -> LocalizationResult:
+        """Localize an RGB uint8 image (H, W, 3) with intrinsics K (3, 3) in its own pixels."""
+        x, K_net, (sx, sy) = self._network_input(image_HW3, np.asarray(K, dtype=np.float64))
+        t0 = time.perf_counter()
+        heat = self.ensemble.heatmaps(x, self.inference)
+        t1 = time.perf_counter()
+        d = self.detection
+        det = self.ensemble.detect_heatmaps(heat, d["threshold"], d["window"], d["method"])
+        t2 = time.perf_counter()
+        mask = det.detected[0]
+        uv_net = det.uv[0][mask].astype(np.float64)
+        weights = detection_weights(det.peak[0][mask].astype(np.float64), self.solver.weight_exponent)
+        res = solve_pose(uv_net, self.ensemble.landmarks_xyz[mask], K_net, weights, self.solver)
+        t3 = time.perf_counter()
+        uv = uv_net / np.array([sx, sy])
+        return LocalizationResult(res.success, res.R, res.t, uv, det.landmark_ids[mask],
+                                  self.ensemble.landmarks_xyz[mask], weights, res.inliers,
+                                  res.reason, {"network": t1 - t0, "detection": t2 - t1, "solver": t3 - t2})
+
+    def draw(self, image_HW3: np.ndarray, K: np.ndarray, result: LocalizationResult, out_path: str | Path,
+             R_gt: np.ndarray | None = None, t_gt: np.ndarray | None = None) -> Path:
+        """The paper's Fig. 6: detections over the query (inliers green, outliers red; size ~ weight) and, given
+        the true pose, the true landmark projections (white crosses) joined to their detections."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        from sldstar.geometry import project
+        from sldstar.io_utils import atomic_path
+
+        fig, ax = plt.subplots(figsize=(image_HW3.shape[1] / 100, image_HW3.shape[0] / 100), dpi=100)
+        ax.imshow(image_HW3)
+        inl = result.inliers.astype(bool) if len(result.inliers) else np.zeros(len(result.uv), bool)
+        size = 10 + 60 * (result.weights / max(result.weights.max(), 1e-9) if len(result.weights) else 0)
+        if R_gt is not None:
+            gt_uv, _ = project(result.xyz, R_gt, t_gt, K)
+            for (u0, v0), (u1, v1) in zip(result.uv, gt_uv, strict=True):
+                ax.plot([u0, u1], [v0, v1], "-", c="yellow", lw=0.7)
+            ax.scatter(gt_uv[:, 0], gt_uv[:, 1], marker="x", c="white", s=12, lw=0.8)
+        ax.scatter(result.uv[inl, 0], result.uv[inl, 1], s=size[inl] if np.ndim(size) else size, facecolors="none",
+                   edgecolors="lime", lw=1.2)
+        ax.scatter(result.uv[~inl, 0], result.uv[~inl, 1], s=size[~inl] if np.ndim(size) else size,
+                   facecolors="none", edgecolors="red", lw=1.2)
+        ax.set_title(f"{len(result.uv)} detections, {int(inl.sum())} inliers, "
+                     f"{'ok' if result.success else 'failed: ' + result.reason}", fontsize=8)
+        ax.axis("off")
+        out_path = Path(out_path)
+        with atomic_path(out_path) as tmp:
+            fig.savefig(tmp, bbox_inches="tight")
+        plt.close(fig)
+        return out_path
