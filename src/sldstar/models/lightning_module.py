@@ -13,7 +13,6 @@ the output stride and the detection settings.
 
 from __future__ import annotations
 
-
 import lightning as L
 import numpy as np
 import torch

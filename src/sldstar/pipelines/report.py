@@ -1,0 +1,280 @@
+"""Collect the jobs of one or more Hydra sweeps into the paper's tables and plots (``python src/report.py``).
+
+For every sweep folder (``multirun/<task>/<time>/``) it reads ``multirun.yaml`` (what the sweep asked for), expands
+the swept overrides into the expected job list, and matches each expected job to its folder's ``metrics.json``.
+Jobs without metrics are listed as missing or failed, never dropped.
+
+Outputs (in ``--out``, default ``<first sweep>/report``):
+- ``jobs.md`` / ``jobs.csv``: one row per job: swept values, recall at 5 cm/5 deg and 10 cm/10 deg, median errors,
+  time per image (network / detection / solver), model size, peak memory, median angular error (all detections
+  and the first 100 landmarks), detections per image;
+- ``recall_by_scene.md`` / ``.csv``: recall at 5 cm/5 deg per scene and the average (the paper's table shape), when
+  the sweeps cover several scenes (or one: then it is one column plus the average);
+- ``accuracy_vs_speed.png`` (paper Fig. 5), ``recall_vs_landmarks.png`` (capacity sweeps),
+  ``label_quality.png`` (precision / recall per visibility source, from the scenes' label-quality reports).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import itertools
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from sldstar.io_utils import atomic_path, atomic_write_text
+
+COLUMNS = [
+    ("recall_5cm_5deg", "5cm/5° (%)", 100.0), ("recall_10cm_10deg", "10cm/10° (%)", 100.0),
+    ("median_trans_err_cm", "med. trans (cm)", 1.0), ("median_rot_err_deg", "med. rot (°)", 1.0),
+    ("time_per_image_s", "time/img (s)", 1.0), ("time_network_s", "network (s)", 1.0),
+    ("time_detection_s", "detection (s)", 1.0), ("time_solver_s", "solver (s)", 1.0),
+    ("model_size_mb", "size (MB)", 1.0), ("peak_memory_mb", "memory (MB)", 1.0),
+    ("median_angular_error_deg", "ang. err (°)", 1.0),
+    ("median_angular_error_first100_deg", "ang. err first 100 (°)", 1.0),
+    ("detections_per_image", "det./img", 1.0),
+]
+
+
+@dataclass
+class Job:
+    sweep: Path
+    overrides: tuple[str, ...]
+    folder: Path | None = None
+    metrics: dict | None = None
+    config: dict = field(default_factory=dict)
+
+    @property
+    def label(self) -> str:
+        return ",".join(self.overrides) or "(base)"
+
+    @property
+    def status(self) -> str:
+        if self.metrics is not None:
+            return "ok"
+        return "missing" if self.folder is None else "failed (no metrics.json)"
+
+
+def _sweep_values(value) -> list[str]:
+    """Expand a sweeper value ('a,b,c', 'range(0,4)', a list) with Hydra's own override parser."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    text = ",".join(map(str, value)) if isinstance(value, list) else str(value)
+    override = OverridesParser.create().parse_override(f"key={text}")
+    if override.is_sweep_override():
+        return [str(v) for v in override.sweep_string_iterator()]
+    return [override.get_value_element_as_str()]
+
+
+def expected_jobs(sweep: Path) -> list[tuple[str, ...]]:
+    """The cartesian product of the sweep's parameters, as override strings, in Hydra's job order."""
+    cfg = yaml.safe_load((sweep / "multirun.yaml").read_text())
+    params = dict(cfg.get("hydra", {}).get("sweeper", {}).get("params") or {})
+    for ov in cfg.get("hydra", {}).get("overrides", {}).get("task", []) or []:
+        key, _, val = ov.partition("=")
+        if "," in val or val.startswith(("range(", "choice(", "glob(")):
+            params[key.lstrip("+~")] = val
+    keys = list(params)
+    grids = [[f"{k}={v}" for v in _sweep_values(params[k])] for k in keys]
+    return [tuple(c) for c in itertools.product(*grids)] if grids else [()]
+
+
+def collect(sweeps: list[Path]) -> list[Job]:
+    jobs: list[Job] = []
+    for sweep in sweeps:
+        sweep = Path(sweep)
+        if not (sweep / "multirun.yaml").is_file():
+            raise FileNotFoundError(f"{sweep}: not a Hydra sweep folder (no multirun.yaml)")
+        found = {}
+        for folder in sorted(p for p in sweep.iterdir() if (p / ".hydra" / "overrides.yaml").is_file()):
+            ovs = yaml.safe_load((folder / ".hydra" / "overrides.yaml").read_text()) or []
+            found[frozenset(ovs)] = folder
+        for expected in expected_jobs(sweep):
+            folder = next((f for ovs, f in found.items() if set(expected) <= ovs), None)
+            job = Job(sweep, expected, folder)
+            if folder is not None:
+                if (folder / "metrics.json").is_file():
+                    job.metrics = json.loads((folder / "metrics.json").read_text())
+                cfg_file = folder / ".hydra" / "config.yaml"
+                if cfg_file.is_file():
+                    job.config = yaml.safe_load(cfg_file.read_text()) or {}
+            jobs.append(job)
+    return jobs
+
+
+def _fmt(v, scale) -> str:
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "–"
+    return f"{v * scale:.1f}" if scale == 100.0 else f"{v:.3g}"
+
+
+def jobs_table(jobs: list[Job]) -> tuple[str, str]:
+    """Markdown and CSV of every job (failed and missing ones included, with their status)."""
+    head = ["job", "status", *[c[1] for c in COLUMNS]]
+    rows = [[j.label, j.status, *[_fmt((j.metrics or {}).get(k), s) for k, _, s in COLUMNS]] for j in jobs]
+    md = "| " + " | ".join(head) + " |\n|" + "---|" * len(head) + "\n"
+    md += "".join("| " + " | ".join(r) + " |\n" for r in rows)
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["job", "status", *[c[0] for c in COLUMNS]])
+    for j in jobs:
+        w.writerow([j.label, j.status, *[(j.metrics or {}).get(k, "") for k, _, _ in COLUMNS]])
+    return md, buf.getvalue()
+
+
+def recall_by_scene(jobs: list[Job]) -> tuple[str, str]:
+    """Recall at 5 cm/5 deg (%) per scene and the average over scenes, rows = the swept values minus the scene."""
+    table: dict[str, dict[str, float]] = {}
+    scenes: list[str] = []
+    for j in jobs:
+        scene = (j.config.get("scene") or {}).get("name", "?")
+        if scene not in scenes:
+            scenes.append(scene)
+        row = ",".join(o for o in j.overrides if not o.startswith("scene")) or "(base)"
+        table.setdefault(row, {})[scene] = (j.metrics or {}).get("recall_5cm_5deg", np.nan)
+    head = ["setting", *scenes, "avg."]
+    md = "| " + " | ".join(head) + " |\n|" + "---|" * len(head) + "\n"
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(head)
+    for row, vals in table.items():
+        v = [vals.get(s, np.nan) for s in scenes]
+        avg = float(np.mean(v)) if np.all(np.isfinite(v)) else np.nan
+        cells = [_fmt(x, 100.0) for x in (*v, avg)]
+        md += "| " + " | ".join([row, *cells]) + " |\n"
+        w.writerow([row, *[f"{100 * x:.2f}" if np.isfinite(x) else "" for x in (*v, avg)]])
+    return md, buf.getvalue()
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_accuracy_vs_speed(jobs: list[Job], out: Path) -> Path | None:
+    """Paper Fig. 5: recall at 5 cm/5 deg against time per image; marker area ~ model size."""
+    ok = [j for j in jobs if j.metrics]
+    if not ok:
+        return None
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 4.5), dpi=120)
+    for j in ok:
+        m = j.metrics
+        ax.scatter(m["time_per_image_s"], 100 * m["recall_5cm_5deg"], s=20 + 4 * m.get("model_size_mb", 0),
+                   alpha=0.7)
+        ax.annotate(j.label, (m["time_per_image_s"], 100 * m["recall_5cm_5deg"]), fontsize=7,
+                    xytext=(3, 3), textcoords="offset points")
+    ax.set_xlabel("time per image (s)")
+    ax.set_ylabel("recall at 5 cm / 5° (%)")
+    ax.set_title("accuracy vs speed (marker area ~ model size)")
+    ax.grid(alpha=0.3)
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, bbox_inches="tight")
+    plt.close(fig)
+    return out
+
+
+def plot_recall_vs_landmarks(jobs: list[Job], out: Path) -> Path | None:
+    """Capacity (paper Table 1): recall and median angular error against landmarks per network."""
+    pts = sorted((j.metrics["num_landmarks"], j.metrics["recall_5cm_5deg"], j.metrics.get("median_angular_error_deg"),
+                  j.metrics.get("median_angular_error_first100_deg"))
+                 for j in jobs if j.metrics and j.metrics.get("num_members") == 1)
+    if len(pts) < 2:
+        return None
+    plt = _plt()
+    n, r, a, a100 = (np.array(v, dtype=float) for v in zip(*pts, strict=True))
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+    ax.plot(n, 100 * r, "o-", label="recall 5 cm / 5°")
+    ax.set_xlabel("landmarks in one network")
+    ax.set_ylabel("recall (%)")
+    ax2 = ax.twinx()
+    ax2.plot(n, a, "s--", c="tab:red", label="median angular error")
+    ax2.plot(n, a100, "^:", c="tab:orange", label="same, first 100 landmarks")
+    ax2.set_ylabel("median angular error (°)")
+    fig.legend(loc="lower center", fontsize=7, ncol=3)
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, bbox_inches="tight")
+    plt.close(fig)
+    return out
+
+
+def plot_label_quality(jobs: list[Job], out: Path) -> Path | None:
+    """Precision and recall of each visibility source vs the synthetic ground truth (prepare's reports)."""
+    reports = set()
+    for j in jobs:
+        scene = j.config.get("scene") or {}
+        if scene.get("root") and scene.get("name"):
+            reports.update((Path(scene["root"]) / scene["name"] / "reports").glob("label_quality-*.json"))
+    if not reports:
+        return None
+    data = json.loads(sorted(reports, key=lambda p: p.stat().st_mtime)[-1].read_text())
+    plt = _plt()
+    sources = list(data)
+    x = np.arange(len(sources))
+    fig, ax = plt.subplots(figsize=(5, 3.5), dpi=120)
+    ax.bar(x - 0.2, [data[s]["precision"] for s in sources], 0.4, label="precision")
+    ax.bar(x + 0.2, [data[s]["recall"] for s in sources], 0.4, label="recall")
+    ax.set_xticks(x, sources)
+    ax.set_ylim(0, 1.05)
+    ax.set_title("visibility labels vs ground truth (train images)")
+    ax.legend()
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, bbox_inches="tight")
+    plt.close(fig)
+    return out
+
+
+def report(sweeps: list[Path], out_dir: Path | None = None, use_wandb: bool = False) -> dict:
+    jobs = collect(sweeps)
+    out_dir = Path(out_dir or Path(sweeps[0]) / "report")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    md, csv_text = jobs_table(jobs)
+    scene_md, scene_csv = recall_by_scene(jobs)
+    atomic_write_text(out_dir / "jobs.md", md)
+    atomic_write_text(out_dir / "jobs.csv", csv_text)
+    atomic_write_text(out_dir / "recall_by_scene.md", scene_md)
+    atomic_write_text(out_dir / "recall_by_scene.csv", scene_csv)
+    plots = [p for p in (plot_accuracy_vs_speed(jobs, out_dir / "accuracy_vs_speed.png"),
+                         plot_recall_vs_landmarks(jobs, out_dir / "recall_vs_landmarks.png"),
+                         plot_label_quality(jobs, out_dir / "label_quality.png")) if p is not None]
+    bad = [j for j in jobs if j.status != "ok"]
+    print(md)
+    print(scene_md)
+    if bad:
+        print(f"{len(bad)} of {len(jobs)} jobs have no metrics:")
+        for j in bad:
+            print(f"  - {j.label}: {j.status} ({j.folder or j.sweep})")
+    if use_wandb:
+        import wandb
+
+        run = wandb.init(project="sldstar", job_type="report", name=f"report-{Path(sweeps[0]).name}")
+        run.log({"jobs": _wandb_table(csv_text), "recall_by_scene": _wandb_table(scene_csv),
+                 **{p.stem: wandb.Image(str(p)) for p in plots}})
+        run.finish()
+    return {"jobs": jobs, "out_dir": out_dir, "plots": plots, "failed": bad}
+
+
+def _wandb_table(csv_text: str):
+    import wandb
+
+    rows = list(csv.reader(io.StringIO(csv_text)))
+    return wandb.Table(columns=rows[0], data=rows[1:])
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("sweeps", nargs="+", type=Path, help="Hydra multirun folders (multirun/<task>/<time>)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: <first sweep>/report)")
+    p.add_argument("--wandb", action="store_true", help="also log the tables and plots to wandb")
+    a = p.parse_args(argv)
+    result = report(a.sweeps, a.out, a.wandb)
+    print(f"tables and plots in {result['out_dir']}")
