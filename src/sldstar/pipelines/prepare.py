@@ -183,7 +183,7 @@ def depth_files(scene: Indoor6Scene) -> list[Path | None]:
 
 def mesh_stage(scene: Indoor6Scene, scene_cfg: dict, progress: bool = True) -> tuple[Path, DepthSource, dict]:
     from sldstar.scene.colmap import read_model
-    from sldstar.visibility.depth_alignment import DepthAlignmentConfig, align_depths
+    from sldstar.visibility.depth_alignment import DepthAlignmentConfig, align_depths, track_length_mask
     from sldstar.visibility.tsdf import fuse_tsdf, write_mesh
 
     files = depth_files(scene)
@@ -205,16 +205,15 @@ def mesh_stage(scene: Indoor6Scene, scene_cfg: dict, progress: bool = True) -> t
     def compute():
         model = read_model(scene.colmap_dir())
         frame = frame_of_sfm_image(scene, model.image_names)
-        min_track = int(align_cfg_dict.get("min_point_track_length", 50))
-        lengths = model.track_lengths()
-        per_obs_point = np.repeat(np.arange(model.num_points), lengths)
+        point_of_obs = np.repeat(np.arange(model.num_points), model.track_lengths())
         obs_frame = frame[model.track_images]
-        keep = (lengths[per_obs_point] >= min_track) & (obs_frame >= 0)
-        keep &= np.isin(obs_frame, train)
+        # Paper: prune 3D points seen in fewer than N images (distinct images), and use train images only.
+        use = track_length_mask(point_of_obs, obs_frame, int(align_cfg_dict.get("min_point_track_length", 50)))
+        use &= (obs_frame >= 0) & np.isin(obs_frame, train)
         cfg = DepthAlignmentConfig(**align_cfg_dict)
         provisional = DepthSource(scene, files, np.ones(len(files)), np.zeros(len(files)))
-        result = align_depths(provisional.raw, K, R, t, obs_frame[keep], model.track_xy[keep],
-                              model.xyz[per_obs_point[keep]], cfg)
+        result = align_depths(provisional.raw, K, R, t, obs_frame, model.track_xy, model.xyz[point_of_obs], cfg,
+                              obs_mask=use, progress=progress)
         kept = np.asarray(result.kept) & np.isin(np.arange(scene.num_images), train)
         report = {
             "images_train": int(len(train)), "images_kept": int(kept.sum()),

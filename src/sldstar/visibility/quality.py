@@ -1,0 +1,76 @@
+"""Compare visibility label sources (e.g. mesh, sfm, sfm_depth) against a reference labelling."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _ratio(num, den):
+    """num / den elementwise, NaN where den == 0 (an undefined precision or recall)."""
+    num = np.asarray(num, dtype=np.float64)
+    den = np.asarray(den, dtype=np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
+
+
+def label_quality(pred, truth, columns=None) -> dict:
+    """Precision / recall / F1 of predicted visibility labels against reference labels.
+
+    Args:
+        pred, truth: (N, M) bool (landmarks x images).
+        columns: optional image columns to evaluate (index array or (M,) bool mask), e.g. the train images.
+    Returns:
+        dict with the totals ``tp``, ``fp``, ``fn`` (int), ``precision``, ``recall``, ``f1`` (float, NaN when
+        undefined), ``mean_positives_per_landmark`` (mean predicted positives per landmark), and per-landmark
+        (N,) arrays ``positives_per_landmark`` (predicted), ``truth_positives_per_landmark``,
+        ``tp_per_landmark``, ``precision_per_landmark``, ``recall_per_landmark``.
+    """
+    pred = np.asarray(pred)
+    truth = np.asarray(truth)
+    if pred.ndim != 2 or pred.shape != truth.shape:
+        raise ValueError(f"pred and truth must be (N, M) matrices of the same shape, got {pred.shape} and "
+                         f"{truth.shape}")
+    pred, truth = pred.astype(bool), truth.astype(bool)
+    if columns is not None:
+        columns = np.asarray(columns)
+        if columns.dtype == bool and columns.shape != (pred.shape[1],):
+            raise ValueError(f"a boolean column mask must have shape ({pred.shape[1]},), got {columns.shape}")
+        if columns.dtype != bool and (not np.issubdtype(columns.dtype, np.integer)
+                                      or np.any((columns < 0) | (columns >= pred.shape[1]))):
+            raise ValueError(f"columns must be image indices in [0, {pred.shape[1]}) or a boolean mask")
+        pred, truth = pred[:, columns], truth[:, columns]
+    tp_l = np.sum(pred & truth, axis=1)
+    pos_l = pred.sum(axis=1)
+    true_l = truth.sum(axis=1)
+    tp, fp, fn = int(tp_l.sum()), int(pos_l.sum() - tp_l.sum()), int(true_l.sum() - tp_l.sum())
+    precision = float(_ratio(tp, tp + fp))
+    recall = float(_ratio(tp, tp + fn))
+    f1 = float(_ratio(2 * tp, 2 * tp + fp + fn))
+    return {
+        "tp": tp,
+        "fp": fp,
+        "fn": fn,
+        "precision": precision,
+        "recall": recall,
+        "f1": f1,
+        "mean_positives_per_landmark": float(pos_l.mean()) if len(pos_l) else float("nan"),
+        "positives_per_landmark": pos_l,
+        "truth_positives_per_landmark": true_l,
+        "tp_per_landmark": tp_l,
+        "precision_per_landmark": _ratio(tp_l, pos_l),
+        "recall_per_landmark": _ratio(tp_l, true_l),
+    }
+
+
+def _fmt(value: float, digits: int = 3) -> str:
+    return "-" if not np.isfinite(value) else f"{value:.{digits}f}"
+
+
+def quality_table(metrics_by_source: dict[str, dict]) -> str:
+    """Markdown table, one row per label source, from ``{source: label_quality(...)}``."""
+    lines = ["| source | precision | recall | F1 | TP | FP | FN | labels / landmark |",
+             "|---|---|---|---|---|---|---|---|"]
+    for source, q in metrics_by_source.items():
+        lines.append(f"| {source} | {_fmt(q['precision'])} | {_fmt(q['recall'])} | {_fmt(q['f1'])} | {q['tp']} | "
+                     f"{q['fp']} | {q['fn']} | {_fmt(q['mean_positives_per_landmark'], 1)} |")
+    return "\n".join(lines) + "\n"
