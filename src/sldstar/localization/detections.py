@@ -1,0 +1,186 @@
+"""Heatmaps -> landmark detections: peak value, sub-pixel 2D position, detected flag, PnP weight.
+
+A detector outputs one heatmap per landmark at output stride ``ds``. Heatmap cell (i, j) (row i, column j)
+corresponds to input pixel (x, y) = (ds * j, ds * i): there is no half-pixel offset (spec 4.3), so a
+sub-pixel cell position (x_cell, y_cell) maps to input pixels by a plain multiplication by ds.
+
+Two sub-pixel methods (spec 7 "Detection and sub-pixel location", 9 "Sub-pixel step", 11):
+
+- ``"window"`` (the paper's method, default): value-weighted mean of the cell coordinates over a
+  ``window x window`` patch centred at the argmax; negative heatmap values are clipped to 0 before
+  weighting. At the borders the patch is shrunk symmetrically per axis so it stays centred on the argmax
+  (a patch cut off on one side only would pull the estimate towards the interior). A landmark is detected
+  iff its raw peak v > threshold (paper: "prune v <= 0.3").
+- ``"global_centroid"`` (the official 3dv24 code, for compatibility): ``h <- h * [h > thr]``, ``h <- h**2``,
+  detected iff ``max(h) > thr`` (i.e. v > sqrt(0.3) = 0.548 for thr 0.3), position = weighted centroid over
+  the WHOLE map with the official ``+1e-4`` in the denominator. Two blobs above the threshold are averaged
+  into a point between them: the official bug this mode reproduces on purpose.
+
+Everything is vectorised over the batch B and the landmarks L and runs on the device of the heatmaps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+DETECTION_METHODS = ("window", "global_centroid")
+
+# Official 3dv24 centroid denominator guard (spec 7 step 4); kept only in the compat method.
+_OFFICIAL_CENTROID_EPS = 1e-4
+
+
+class DetectionInputError(ValueError):
+    """Heatmaps or detection parameters are not of the expected form."""
+
+
+@dataclass(frozen=True)
+class Detections:
+    """Per-landmark detections of a batch; channel l is the model's l-th landmark.
+
+    Attributes:
+        peak: (B, L) raw heatmap peak value v (before any thresholding or squaring).
+        uv: (B, L, 2) sub-pixel position (x, y) in INPUT-image pixels (heatmap cell * output stride).
+        detected: (B, L) bool, whether the landmark counts as detected (see the module docstring).
+    """
+
+    peak: torch.Tensor
+    uv: torch.Tensor
+    detected: torch.Tensor
+
+    def matches(self, image_index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The detected landmarks of one image as NumPy arrays.
+
+        Returns:
+            channels (K,) int64 heatmap channel of each detection, uv (K, 2) float64 input pixels,
+            peak (K,) float64 raw peak values.
+        """
+        if not 0 <= image_index < self.peak.shape[0]:
+            raise DetectionInputError(f"image_index must be in [0, {self.peak.shape[0]}), got {image_index}")
+        detected = self.detected[image_index].detach().cpu().numpy()
+        channels = np.flatnonzero(detected)
+        uv = self.uv[image_index].detach().cpu().numpy().astype(np.float64)[channels]
+        peak = self.peak[image_index].detach().cpu().numpy().astype(np.float64)[channels]
+        return channels, uv, peak
+
+
+def _validate(heatmaps, output_stride: float, window: int, method: str) -> torch.Tensor:
+    if isinstance(heatmaps, np.ndarray):
+        heatmaps = torch.from_numpy(heatmaps)
+    if not isinstance(heatmaps, torch.Tensor):
+        raise DetectionInputError(f"heatmaps must be a torch.Tensor (B, L, h, w), got "
+                                  f"{type(heatmaps).__name__}")
+    if heatmaps.ndim != 4 or min(heatmaps.shape) == 0:
+        raise DetectionInputError(f"heatmaps must have shape (B, L, h, w) with no empty axis, got "
+                                  f"{tuple(heatmaps.shape)}")
+    if not heatmaps.is_floating_point():
+        raise DetectionInputError(f"heatmaps must be a floating-point tensor, got {heatmaps.dtype}")
+    if not output_stride > 0:
+        raise DetectionInputError(f"output_stride must be > 0 (input pixels per heatmap cell), got "
+                                  f"{output_stride}")
+    if method not in DETECTION_METHODS:
+        raise DetectionInputError(f"method must be one of {DETECTION_METHODS}, got {method!r}")
+    if method == "window" and (int(window) != window or window < 1 or window % 2 == 0):
+        raise DetectionInputError(f"window must be an odd positive integer (heatmap cells), got {window}")
+    # Half-precision maps would quantise the coordinate sums; compute in float32 at least.
+    return heatmaps if heatmaps.dtype == torch.float64 else heatmaps.float()
+
+
+def _window_centroid(heat_BLHW: torch.Tensor, window: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Peak value (B, L) and window-weighted sub-pixel cell position (B, L, 2) as (x, y)."""
+    B, L, H, W = heat_BLHW.shape
+    flat = heat_BLHW.reshape(B, L, H * W)
+    peak, argmax = flat.max(dim=-1)  # (B, L)
+    row, col = argmax // W, argmax % W
+    r = window // 2
+    # Half-widths shrunk per axis at the borders so the window stays centred on the argmax.
+    half_y = torch.minimum(torch.minimum(row, (H - 1) - row), torch.full_like(row, r))
+    half_x = torch.minimum(torch.minimum(col, (W - 1) - col), torch.full_like(col, r))
+
+    offsets = torch.arange(-r, r + 1, device=heat_BLHW.device)
+    dy = offsets.view(1, 1, -1, 1)  # (1, 1, win, 1)
+    dx = offsets.view(1, 1, 1, -1)  # (1, 1, 1, win)
+    inside = (dy.abs() <= half_y[..., None, None]) & (dx.abs() <= half_x[..., None, None])  # (B, L, win, win)
+    rows = (row[..., None, None] + dy).clamp(0, H - 1)
+    cols = (col[..., None, None] + dx).clamp(0, W - 1)
+    index = (rows * W + cols).reshape(B, L, -1)
+    values = torch.gather(flat, 2, index).reshape(B, L, window, window)
+
+    weights = values.clamp(min=0) * inside
+    total = weights.sum(dim=(-2, -1))
+    x = (weights * cols).sum(dim=(-2, -1))
+    y = (weights * rows).sum(dim=(-2, -1))
+    has_mass = total > 0
+    # A map with no positive value in the window has no weighted mean: fall back to the argmax cell.
+    safe_total = torch.where(has_mass, total, torch.ones_like(total))
+    x = torch.where(has_mass, x / safe_total, col.to(x.dtype))
+    y = torch.where(has_mass, y / safe_total, row.to(y.dtype))
+    return peak, torch.stack([x, y], dim=-1)
+
+
+def _official_global_centroid(heat_BLHW: torch.Tensor, threshold: float):
+    """Official 3dv24 detection (spec 7 steps 1-4): peak v, detected flag and whole-map centroid (x, y)."""
+    _, _, H, W = heat_BLHW.shape
+    peak = heat_BLHW.amax(dim=(-2, -1))
+    squared = torch.where(heat_BLHW > threshold, heat_BLHW, torch.zeros_like(heat_BLHW)) ** 2
+    detected = squared.amax(dim=(-2, -1)) > threshold
+    denominator = squared.sum(dim=(-2, -1)) + _OFFICIAL_CENTROID_EPS
+    cols = torch.arange(W, device=heat_BLHW.device, dtype=heat_BLHW.dtype)
+    rows = torch.arange(H, device=heat_BLHW.device, dtype=heat_BLHW.dtype)
+    x = (squared.sum(dim=-2) * cols).sum(dim=-1) / denominator
+    y = (squared.sum(dim=-1) * rows).sum(dim=-1) / denominator
+    return peak, torch.stack([x, y], dim=-1), detected
+
+
+@torch.no_grad()
+def extract_detections(
+    heatmaps,
+    output_stride: float,
+    threshold: float = 0.3,
+    window: int = 17,
+    method: str = "window",
+) -> Detections:
+    """Detect every landmark of every image from its heatmap.
+
+    Args:
+        heatmaps: (B, L, h, w) raw network output at ``output_stride`` (torch; NumPy is converted).
+        output_stride: input pixels per heatmap cell, ds (8 for SLD*, 4 for SLD).
+        threshold: detection threshold on the raw peak v (``"window"``), or the official threshold on
+            the zeroed-and-squared map (``"global_centroid"``, see the module docstring).
+        window: side of the square patch in heatmap cells (odd), only for ``"window"``.
+        method: ``"window"`` (paper) or ``"global_centroid"`` (official 3dv24 code).
+
+    Returns:
+        :class:`Detections` with ``uv`` in input-image pixels, on the device of ``heatmaps``.
+    """
+    heat = _validate(heatmaps, output_stride, window, method)
+    if method == "window":
+        peak, cell_xy = _window_centroid(heat, int(window))
+        detected = peak > threshold
+    else:
+        peak, cell_xy, detected = _official_global_centroid(heat, threshold)
+    return Detections(peak=peak, uv=cell_xy * output_stride, detected=detected)
+
+
+def detection_weights(peak, exponent: float):
+    """PnP weight of each detection, w = v ** e (paper "Weighted pose estimation"; e = 2 is best, Table 3).
+
+    Args:
+        peak: raw peak values v, any shape (torch tensor or NumPy array). Negative values count as 0.
+        exponent: e >= 0; e = 0 gives all ones (the unweighted solver).
+
+    Returns:
+        Weights of the same shape and type as ``peak``.
+    """
+    if not exponent >= 0:
+        raise DetectionInputError(f"weight exponent must be >= 0, got {exponent}")
+    if isinstance(peak, torch.Tensor):
+        if exponent == 0:
+            return torch.ones_like(peak)
+        return peak.clamp(min=0) ** exponent
+    peak = np.asarray(peak, dtype=np.float64)
+    if exponent == 0:
+        return np.ones_like(peak)
+    return np.clip(peak, 0.0, None) ** exponent

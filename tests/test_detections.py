@@ -1,0 +1,174 @@
+"""Heatmap -> detection extraction: sub-pixel accuracy, the official global-centroid quirk, thresholds."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from sldstar.localization.detections import (
+    DetectionInputError,
+    Detections,
+    detection_weights,
+    extract_detections,
+)
+
+H, W = 44, 80  # 640x352 input at stride 8
+SIGMA = 2.5  # the SLD* target sigma in heatmap cells (spec 4.3)
+
+
+def gaussian(x0: float, y0: float, peak: float = 1.0, h: int = H, w: int = W, sigma: float = SIGMA):
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64),
+                            indexing="ij")
+    return peak * torch.exp(-((xs - x0) ** 2 + (ys - y0) ** 2) / (2 * sigma**2))
+
+
+def window_reference(heat: np.ndarray, window: int):
+    """Independent per-map implementation of the documented window rule (explicit loops)."""
+    h, w = heat.shape
+    i, j = np.unravel_index(np.argmax(heat), heat.shape)
+    r = window // 2
+    ry, rx = min(r, i, h - 1 - i), min(r, j, w - 1 - j)
+    sx = sy = total = 0.0
+    for y in range(i - ry, i + ry + 1):
+        for x in range(j - rx, j + rx + 1):
+            value = max(float(heat[y, x]), 0.0)
+            sx, sy, total = sx + value * x, sy + value * y, total + value
+    if total == 0:
+        return float(heat[i, j]), float(j), float(i)
+    return float(heat[i, j]), sx / total, sy / total
+
+
+def test_window_recovers_subpixel_blob_positions():
+    centres = [(23.37, 11.61), (60.92, 30.08), (5.5, 20.25)]
+    heat = torch.stack([torch.stack([gaussian(x, y) for x, y in centres])] * 2).float()  # (2, 3, H, W)
+    det = extract_detections(heat, output_stride=8)
+    assert isinstance(det, Detections)
+    assert det.peak.shape == (2, 3) and det.uv.shape == (2, 3, 2) and det.detected.shape == (2, 3)
+    cells = det.uv / 8.0
+    for l, (x, y) in enumerate(centres):
+        assert torch.all((cells[:, l, 0] - x).abs() < 0.1)
+        assert torch.all((cells[:, l, 1] - y).abs() < 0.1)
+    assert det.detected.all()
+    # uv is in input pixels: cell * stride, no half-pixel offset (spec 4.3).
+    unit = extract_detections(heat, output_stride=1)
+    torch.testing.assert_close(det.uv, unit.uv * 8.0)
+
+
+def test_window_picks_the_higher_blob_while_global_centroid_averages():
+    high, low = (20.3, 15.7), (60.6, 28.2)
+    heat = (gaussian(*high, peak=1.0) + gaussian(*low, peak=0.8))[None, None].float()
+    window = extract_detections(heat, 8, method="window")
+    assert abs(window.uv[0, 0, 0].item() / 8 - high[0]) < 0.1
+    assert abs(window.uv[0, 0, 1].item() / 8 - high[1]) < 0.1
+
+    official = extract_detections(heat, 8, method="global_centroid")
+    # Independent evaluation of the official formula: zero <= 0.3, square, centroid with +1e-4.
+    h = heat[0, 0].double().numpy()
+    h = np.where(h > 0.3, h, 0.0) ** 2
+    ys, xs = np.mgrid[:H, :W]
+    expected = np.array([(h * xs).sum(), (h * ys).sum()]) / (h.sum() + 1e-4)
+    np.testing.assert_allclose(official.uv[0, 0].numpy() / 8, expected, atol=1e-3)
+    # The documented bug: the location lands between the blobs, far from both.
+    x = expected[0]
+    assert high[0] + 10 < x < low[0] - 10
+    assert official.peak[0, 0].item() == pytest.approx(window.peak[0, 0].item())
+
+
+def test_detection_thresholds_window_vs_official():
+    peaks = [0.2, 0.3, 0.31, 0.5, 0.548, 0.6, 1.2]
+    heat = torch.stack([gaussian(40.0, 20.0, peak=p) for p in peaks])[None].float()  # (1, 7, H, W)
+    window = extract_detections(heat, 8, threshold=0.3, method="window")
+    official = extract_detections(heat, 8, threshold=0.3, method="global_centroid")
+    np.testing.assert_allclose(window.peak[0].numpy(), peaks, rtol=1e-6)
+    # Paper: prune v <= 0.3 (strict). Official: (v * [v > 0.3])^2 > 0.3, i.e. v > sqrt(0.3) = 0.5477.
+    assert window.detected[0].tolist() == [False, False, True, True, True, True, True]
+    assert official.detected[0].tolist() == [p > math.sqrt(0.3) for p in peaks]
+    assert official.detected[0].tolist() == [False, False, False, False, True, True, True]
+    higher = extract_detections(heat, 8, threshold=0.55, method="window")
+    assert higher.detected[0].tolist() == [p > 0.55 for p in peaks]
+
+
+def test_vectorised_window_equals_per_landmark_loop():
+    gen = torch.Generator().manual_seed(0)
+    B, L, h, w = 2, 6, 20, 30
+    heat = 0.2 * torch.randn(B, L, h, w, generator=gen, dtype=torch.float64)
+    # Peaks in the interior, at corners and on edges (where the window must shrink).
+    peaks_at = [(10, 15), (0, 0), (19, 29), (1, 28), (18, 3), (7, 0)]
+    for b in range(B):
+        for l, (i, j) in enumerate(peaks_at):
+            heat[b, l] += gaussian(j + 0.3 * b, i - 0.2 * b, peak=1.5, h=h, w=w)
+    for window in (1, 5, 17):
+        det = extract_detections(heat, 4, window=window)
+        for b in range(B):
+            for l in range(L):
+                peak, x, y = window_reference(heat[b, l].numpy(), window)
+                assert det.peak[b, l].item() == pytest.approx(peak, abs=1e-12)
+                np.testing.assert_allclose(det.uv[b, l].numpy(), [4 * x, 4 * y], atol=1e-9)
+
+
+def test_border_window_stays_centred_on_the_peak():
+    # True centre 0.3 cells from the left edge: a one-sided window would be pulled ~2 cells inwards.
+    heat = gaussian(0.3, 20.0)[None, None]
+    det = extract_detections(heat, 1)
+    assert abs(det.uv[0, 0, 0].item() - 0.3) <= 0.3 + 1e-9
+    assert abs(det.uv[0, 0, 1].item() - 20.0) < 1e-6
+    h = heat[0, 0].numpy()
+    one_sided = (h[12:29, 0:9] * np.arange(9)).sum() / h[12:29, 0:9].sum()
+    assert one_sided > 1.5  # what the centred window avoids
+
+
+def test_negative_values_are_clipped_before_weighting():
+    heat = gaussian(30.4, 20.6) - 0.5 * gaussian(36.0, 20.0, sigma=1.0)  # a negative dip inside the window
+    clipped = heat.clamp(min=0)
+    a = extract_detections(heat[None, None], 8)
+    b = extract_detections(clipped[None, None], 8)
+    torch.testing.assert_close(a.uv, b.uv)
+
+
+def test_map_without_positive_values_falls_back_to_argmax_and_is_not_detected():
+    heat = -torch.ones(1, 1, H, W)
+    heat[0, 0, 7, 9] = -0.1
+    det = extract_detections(heat, 8)
+    assert det.uv[0, 0].tolist() == [72.0, 56.0]
+    assert not det.detected[0, 0]
+
+
+def test_half_precision_input_and_matches_helper():
+    heat = torch.stack([gaussian(12.25, 30.5, peak=0.9), gaussian(50.0, 10.0, peak=0.2)])[None].half()
+    det = extract_detections(heat, 8)
+    assert det.uv.dtype == torch.float32
+    channels, uv, peak = det.matches(0)
+    assert channels.tolist() == [0]
+    np.testing.assert_allclose(uv[0] / 8, [12.25, 30.5], atol=0.1)
+    # The grid maximum of an off-grid Gaussian: cell (30, 12) is (0.25, 0.5) cells from the centre.
+    assert peak[0] == pytest.approx(0.9 * math.exp(-(0.25**2 + 0.5**2) / (2 * SIGMA**2)), abs=1e-3)
+    with pytest.raises(DetectionInputError, match="image_index"):
+        det.matches(1)
+
+
+def test_detection_weights():
+    peak = torch.tensor([0.5, 0.9, -0.1])
+    torch.testing.assert_close(detection_weights(peak, 2.0), torch.tensor([0.25, 0.81, 0.0]))
+    torch.testing.assert_close(detection_weights(peak, 0.0), torch.ones(3))
+    np.testing.assert_allclose(detection_weights(np.array([0.5, 0.9]), 1.5), [0.5**1.5, 0.9**1.5])
+    np.testing.assert_array_equal(detection_weights(np.array([0.5, 0.0]), 0), [1.0, 1.0])
+    with pytest.raises(DetectionInputError, match="exponent"):
+        detection_weights(peak, -1.0)
+
+
+@pytest.mark.parametrize(
+    "heat, kwargs, match",
+    [
+        (torch.zeros(3, H, W), {}, "shape"),
+        (torch.zeros(1, 1, H, W, dtype=torch.int64), {}, "floating"),
+        (torch.zeros(1, 1, H, W), {"window": 16}, "odd"),
+        (torch.zeros(1, 1, H, W), {"method": "nms"}, "method"),
+        (torch.zeros(1, 1, H, W), {"output_stride": 0}, "output_stride"),
+        ([[1.0]], {}, "torch.Tensor"),
+    ],
+)
+def test_bad_input_raises(heat, kwargs, match):
+    kwargs = {"output_stride": 8, **kwargs}
+    with pytest.raises(DetectionInputError, match=match):
+        extract_detections(heat, **kwargs)
