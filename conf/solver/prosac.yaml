@@ -10,9 +10,14 @@ ransac_threshold_px: 4.0     # inlier threshold, pixels of the network input ima
 ransac_threshold_deg: null   # if set, an angular threshold instead (degrees)
 ransac_iterations: 10000
 confidence: 0.9999
+ransac_local_optimization: false  # USAC's own local optimisation (slower; our refinement follows anyway)
 refine: true
 refine_loss: huber           # huber | cauchy | l2
 refine_scale_px: 2.0
 refine_iterations: 20
 min_detections: 4
 seed: 0
+# The official baseline (method: official): 125 hypotheses, 1 - cos tolerance 1e-3, Huber f_scale 1e-3.
+official_iterations: 125
+official_cos_tolerance: 1.0e-3
+official_huber_scale: 1.0e-3
