@@ -17,6 +17,7 @@ import lightning as L
 import numpy as np
 import torch
 
+from sldstar.evaluation.metrics import detection_errors
 from sldstar.localization.detections import extract_detections
 from sldstar.models import build_detector
 
@@ -116,10 +117,16 @@ class LandmarkDetectorModule(L.LightningModule):
         d = self.hparams.detection
         det = extract_detections(heat, self.output_stride, threshold=d["threshold"], window=d["window"],
                                  method=d["method"])
-        errors, counts = detection_bearing_errors(det.uv, det.detected, batch["K"], batch["landmarks_cam"],
-                                                  batch["visibility"])
-        self._val_errors.append(errors.cpu())
-        self._val_counts += counts.cpu()
+        detected = det.detected.cpu().numpy()
+        value = batch["visibility"].cpu().numpy()
+        uv, uv_gt = det.uv.cpu().numpy(), batch["landmark_uv"].cpu().numpy()
+        cam, K = batch["landmarks_cam"].cpu().numpy(), batch["K"].cpu().numpy()
+        for b in range(len(detected)):
+            use = detected[b] & (value[b] > 0)  # detections of landmarks inside the image
+            _, angular = detection_errors(uv[b][use], uv_gt[b][use], cam[b][use], K[b])
+            self._val_errors.append(torch.from_numpy(angular))
+        self._val_counts += torch.tensor([(value >= 1).sum(), (detected & (value >= 1)).sum(), (value == 0).sum(),
+                                          (detected & (value == 0)).sum()])
 
     def on_validation_epoch_end(self):
         errors = torch.cat(self._val_errors) if self._val_errors else torch.zeros(0)
@@ -133,26 +140,8 @@ class LandmarkDetectorModule(L.LightningModule):
         }, prog_bar=True)
 
 
-def detection_bearing_errors(uv_BL2, detected_BL, K_B33, landmarks_cam_BL3, visibility_BL):
-    """Angles (degrees) between detected bearings and true landmark directions, over detections of landmarks
-    that are inside the image (visibility value > 0), and counts [visible, detected & visible, outside,
-    detected & outside] for detection rates.
-    """
-    ones = torch.ones_like(uv_BL2[..., :1])
-    pix = torch.cat([uv_BL2.to(K_B33.dtype), ones.to(K_B33.dtype)], dim=-1)  # (B, L, 3)
-    rays = torch.einsum("bij,blj->bli", torch.linalg.inv(K_B33), pix)
-    cos = torch.nn.functional.cosine_similarity(rays, landmarks_cam_BL3.to(rays.dtype), dim=-1)
-    angles = torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0)))
-    inside = visibility_BL > 0
-    visible = visibility_BL >= 1.0
-    use = detected_BL & inside
-    counts = torch.stack([visible.sum(), (detected_BL & visible).sum(), (~inside).sum(),
-                          (detected_BL & ~inside).sum()])
-    return angles[use], counts
-
-
 DEFAULT_OPTIM = {"lr": 1e-3, "betas": [0.9, 0.999], "eps": 1e-4, "weight_decay": 0.01, "lr_step_epochs": 40,
                  "lr_gamma": 0.5, "min_lr": 5e-5, "loss_reduction": "sum", "grad_spike_threshold": 1e4}
 DEFAULT_DETECTION = {"threshold": 0.3, "window": 17, "method": "window"}
 
-__all__ = ["LandmarkDetectorModule", "detection_bearing_errors"]
+__all__ = ["LandmarkDetectorModule"]
