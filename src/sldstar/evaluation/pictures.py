@@ -80,7 +80,8 @@ def landmark_patches(scene, landmark_xyz: np.ndarray, visibility_rows: dict[str,
             if c >= len(chosen):
                 continue
             frame = scene.frames[chosen[c]]
-            (u, v), _ = project(landmark_xyz[None], frame.R, frame.t, frame.K)
+            uv, _ = project(landmark_xyz[None], frame.R, frame.t, frame.K)
+            u, v = uv[0]
             with Image.open(scene.image_path(frame.name)) as img:
                 half = patch // 2
                 crop = img.convert("RGB").crop((int(u) - half, int(v) - half, int(u) + half, int(v) + half))

@@ -302,7 +302,8 @@ def label_quality_stage(prepared: PreparedScene, scene_cfg: dict) -> Path | None
         table = quality_table(rows)
         atomic_write_text(out, f"# Label quality on {scene.name} (train images, vs ground-truth visibility)\n\n"
                                f"{table}\n")
-        atomic_write_text(out.with_suffix(".json"), json.dumps(rows, default=float, indent=1))
+        scalars = {s: {k: v for k, v in r.items() if np.ndim(v) == 0} for s, r in rows.items()}
+        atomic_write_text(out.with_suffix(".json"), json.dumps(scalars, default=float, indent=1))
 
     run_stage("label_quality", [out], key, compute)
     print(out.read_text())

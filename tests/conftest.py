@@ -1,0 +1,35 @@
+"""Shared fixtures: a tiny synthetic scene (oracle SfM, for unit tests only) composed from the Hydra configs."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+os.environ.setdefault("WANDB_MODE", "offline")
+
+
+def compose_config(name: str, overrides: list[str]):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose(config_name=name, overrides=overrides)
+
+
+@pytest.fixture(scope="session")
+def data_dir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("data")
+
+
+@pytest.fixture(scope="session")
+def tiny_overrides(data_dir) -> list[str]:
+    return [f"paths.data_dir={data_dir}", "scene=synthetic_tiny", "logger=csv", "prepare.pictures=true"]
+
+
+@pytest.fixture(scope="session")
+def tiny_prepared(tiny_overrides):
+    from sldstar.pipelines.prepare import prepare_from_config
+
+    cfg = compose_config("prepare", tiny_overrides[:2])
+    return prepare_from_config(cfg)

@@ -1,0 +1,106 @@
+"""End to end on the tiny synthetic scene: prepare -> train (fast_dev_run) -> evaluate -> reload -> re-solve."""
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import compose_config
+
+
+def test_prepare_outputs_and_second_run_does_no_work(tiny_prepared, tiny_overrides, caplog):
+    from sldstar.pipelines.prepare import prepare_from_config
+
+    p = tiny_prepared
+    assert p.landmarks.shape == (80, 3)
+    for source in ("mesh", "sfm", "sfm_depth"):
+        vis = p.visibility(source)
+        assert vis.shape == (80, p.scene.num_images)
+        assert vis[:, p.scene.split_indices("train")].any()
+    assert p.mesh_path.exists() and p.mesh_path.stat().st_size > 0
+    reports = p.scene.scene_dir / "reports"
+    assert list(reports.glob("label_quality-*.md")) and list(reports.glob("top_view-*.png"))
+    caplog.set_level("INFO")
+    again = prepare_from_config(compose_config("prepare", tiny_overrides[:2]))
+    assert again.landmarks_path == p.landmarks_path
+    ran = [r.message for r in caplog.records if "running ->" in r.message]
+    assert ran == [], f"second prepare redid stages: {ran}"
+
+
+def test_selection_config_change_gives_new_landmark_file(tiny_prepared, tiny_overrides):
+    from sldstar.pipelines.prepare import landmark_stage
+    from omegaconf import OmegaConf
+
+    cfg = compose_config("prepare", [*tiny_overrides[:2], "scene.selection.initial_radius=0.4"])
+    tag, path, _, _ = landmark_stage(tiny_prepared.scene, OmegaConf.to_container(cfg.scene, resolve=True))
+    assert path != tiny_prepared.landmarks_path and path.exists()
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_prepared, tiny_overrides, tmp_path_factory):
+    import os
+
+    from sldstar.pipelines.train import run
+
+    run_dir = tmp_path_factory.mktemp("run")
+    old = os.getcwd()
+    os.chdir(run_dir)  # without Hydra the run directory is the working directory
+
+    overrides = [*tiny_overrides, "ensemble=20x2", "trainer=debug", "data.patch_size=32", "data.batch_size=2",
+                 "data.num_workers=0", "data.val_max_images=2", "scene.image_downsample=1"]
+    try:
+        cfg = compose_config("train", overrides)
+        recall = run(cfg)
+    finally:
+        os.chdir(old)
+    return cfg, recall, run_dir
+
+
+def test_train_writes_ensemble_and_metrics(trained):
+    from pathlib import Path
+
+    from sldstar.evaluation.metrics import METRIC_KEYS
+
+    cfg, recall, run_dir = trained
+    models = Path(cfg.paths.models_dir) / cfg.scene.name
+    (ens,) = [p for p in models.iterdir() if p.name.startswith("sldstar-20x2-default-mesh")]
+    assert (run_dir / "ensemble_dir.txt").read_text().strip() == str(ens)
+    manifest = json.loads((ens / "ensemble.json").read_text())
+    ids = np.concatenate([m["landmark_ids"] for m in manifest["members"]])
+    np.testing.assert_array_equal(np.sort(ids), np.arange(40))
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert set(METRIC_KEYS) <= set(metrics)
+    assert metrics["recall_5cm_5deg"] == recall and 0.0 <= recall <= 1.0
+    assert metrics["num_members"] == 2 and metrics["num_landmarks"] == 40
+
+
+def test_checkpoint_loads_alone_and_predicts(trained):
+    import torch
+    from pathlib import Path
+
+    from sldstar.models.lightning_module import LandmarkDetectorModule
+
+    cfg = trained[0]
+    (ckpt,) = list((Path(cfg.paths.models_dir) / cfg.scene.name).glob("*/member_0/best.ckpt"))
+    module = LandmarkDetectorModule.load_from_checkpoint(ckpt, map_location="cpu").eval()
+    w, h = module.hparams.image_size
+    assert module.landmarks_xyz.shape == (20, 3) and module.output_stride == 8
+    with torch.no_grad():
+        heat = module(torch.rand(1, 3, h, w))
+    assert heat.shape == (1, 20, h // 8, w // 8)
+
+
+def test_resolve_with_other_exponent_uses_cached_predictions(trained, tmp_path):
+    from pathlib import Path
+
+    from sldstar.pipelines.localize import evaluate_ensemble
+
+    cfg = trained[0]
+    (ens,) = [p for p in (Path(cfg.paths.models_dir) / cfg.scene.name).iterdir() if (p / "ensemble.json").exists()]
+    solver = dict(compose_config("localize", ["run_dir=x"]).solver)
+    solver["weight_exponent"] = 1.0
+    m = evaluate_ensemble(ens, solver_cfg=solver, out_dir=tmp_path, progress=False)
+    assert m["predictions_cached"] is True
+    assert (tmp_path / "metrics.json").exists() and (tmp_path / "poses.txt").exists()
+    lines = (tmp_path / "poses.txt").read_text().splitlines()
+    assert lines[0].startswith("# image_name") and len(lines) == 1 + m["num_images"]
