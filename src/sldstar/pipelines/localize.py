@@ -197,10 +197,11 @@ def metrics_table(scene_name: str, m: dict) -> str:
     head = ("| scene | median trans (cm) | median rot (deg) | 1cm1deg | 2cm2deg | 5cm5deg | 10cm10deg | 5deg | "
             "median px err | median ang err (deg) | detections/img | time/img (s) |")
     sep = "|" + "---|" * 12
+    nan = float("nan")
     row = (f"| {scene_name} | {m['median_trans_err_cm']:.4g} | {m['median_rot_err_deg']:.4g} | "
            f"{m['recall_1cm_1deg']:.2%} | {m['recall_2cm_2deg']:.2%} | {m['recall_5cm_5deg']:.2%} | "
-           f"{m['recall_10cm_10deg']:.2%} | {m['recall_5deg']:.2%} | {m.get('median_pixel_error', float('nan')):.4g} | "
-           f"{m.get('median_angular_error_deg', float('nan')):.4g} | {m.get('detections_per_image', float('nan')):.1f} | "
+           f"{m['recall_10cm_10deg']:.2%} | {m['recall_5deg']:.2%} | {m.get('median_pixel_err_px', nan):.4g} | "
+           f"{m.get('median_angular_err_deg', nan):.4g} | {m.get('detections_per_image', nan):.1f} | "
            f"{m['time_per_image_s']:.3f} |")
     return "\n".join([head, sep, row])
 

@@ -35,8 +35,8 @@ COLUMNS = [
     ("time_per_image_s", "time/img (s)", 1.0), ("time_network_s", "network (s)", 1.0),
     ("time_detection_s", "detection (s)", 1.0), ("time_solver_s", "solver (s)", 1.0),
     ("model_size_mb", "size (MB)", 1.0), ("peak_memory_mb", "memory (MB)", 1.0),
-    ("median_angular_error_deg", "ang. err (°)", 1.0),
-    ("median_angular_error_first100_deg", "ang. err first 100 (°)", 1.0),
+    ("median_angular_err_deg", "ang. err (°)", 1.0),
+    ("median_angular_err_deg_first100", "ang. err first 100 (°)", 1.0),
     ("detections_per_image", "det./img", 1.0),
 ]
 
@@ -185,8 +185,8 @@ def plot_accuracy_vs_speed(jobs: list[Job], out: Path) -> Path | None:
 
 def plot_recall_vs_landmarks(jobs: list[Job], out: Path) -> Path | None:
     """Capacity (paper Table 1): recall and median angular error against landmarks per network."""
-    pts = sorted((j.metrics["num_landmarks"], j.metrics["recall_5cm_5deg"], j.metrics.get("median_angular_error_deg"),
-                  j.metrics.get("median_angular_error_first100_deg"))
+    pts = sorted((j.metrics["num_landmarks"], j.metrics["recall_5cm_5deg"], j.metrics.get("median_angular_err_deg"),
+                  j.metrics.get("median_angular_err_deg_first100"))
                  for j in jobs if j.metrics and j.metrics.get("num_members") == 1)
     if len(pts) < 2:
         return None
