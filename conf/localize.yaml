@@ -16,6 +16,9 @@ task: localize
 hydra:
   job:
     chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [paths.data_dir, paths.models_dir, paths.cache_dir, run_dir, hydra.sweep.dir, hydra.run.dir]
   run:
     dir: outputs/${task}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:

@@ -33,7 +33,7 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [ensemble.member, logger, trainer.enable_progress_bar]
+        exclude_keys: [ensemble.member, logger, trainer.enable_progress_bar, paths.data_dir, paths.models_dir, paths.cache_dir, hydra.sweep.dir, hydra.run.dir]
   run:
     dir: outputs/${task}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:

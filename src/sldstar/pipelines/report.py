@@ -84,6 +84,17 @@ def expected_jobs(sweep: Path) -> list[tuple[str, ...]]:
     return [tuple(c) for c in itertools.product(*grids)] if grids else [()]
 
 
+def _resolved(cfg_file: Path) -> dict:
+    """A job's saved config with interpolations (e.g. ${paths.data_dir}) resolved where possible."""
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(cfg_file)
+    try:
+        return OmegaConf.to_container(cfg, resolve=True)
+    except Exception:  # noqa: BLE001 - an unresolvable key (e.g. ${hydra:...}) leaves the raw values
+        return OmegaConf.to_container(cfg, resolve=False)
+
+
 def collect(sweeps: list[Path]) -> list[Job]:
     jobs: list[Job] = []
     for sweep in sweeps:
@@ -102,7 +113,7 @@ def collect(sweeps: list[Path]) -> list[Job]:
                     job.metrics = json.loads((folder / "metrics.json").read_text())
                 cfg_file = folder / ".hydra" / "config.yaml"
                 if cfg_file.is_file():
-                    job.config = yaml.safe_load(cfg_file.read_text()) or {}
+                    job.config = _resolved(cfg_file)
             jobs.append(job)
     return jobs
 
@@ -213,7 +224,8 @@ def plot_label_quality(jobs: list[Job], out: Path) -> Path | None:
     for j in jobs:
         scene = j.config.get("scene") or {}
         if scene.get("root") and scene.get("name"):
-            reports.update((Path(scene["root"]) / scene["name"] / "reports").glob("label_quality-*.json"))
+            reports.update(p for p in (Path(scene["root"]) / scene["name"] / "reports").glob("label_quality-*.json")
+                           if not p.name.endswith(".meta.json"))
     if not reports:
         return None
     data = json.loads(sorted(reports, key=lambda p: p.stat().st_mtime)[-1].read_text())

@@ -1,0 +1,59 @@
+"""report.py on a small real sweep (two tiny jobs) and on a sweep with a failed job."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["scene=synthetic_tiny", "logger=csv", "trainer=debug", "data.patch_size=32", "data.batch_size=2",
+        "data.num_workers=0", "data.val_max_images=2", "scene.image_downsample=1", "prepare.pictures=false"]
+
+
+def _sweep(tmp_path, data_dir, name, params):
+    sweep_dir = tmp_path / name
+    cmd = [sys.executable, str(ROOT / "src" / "train.py"), "-m", f"paths.data_dir={data_dir}", *TINY, *params,
+           f"hydra.sweep.dir={sweep_dir}"]
+    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=900,
+                          env={**__import__("os").environ, "WANDB_MODE": "offline"})
+    return sweep_dir, proc
+
+
+@pytest.fixture(scope="module")
+def weight_sweep(tiny_prepared, data_dir, tmp_path_factory):
+    sweep_dir, proc = _sweep(tmp_path_factory.mktemp("sweeps"), data_dir, "weights",
+                             ["ensemble=20x2", "solver.weight_exponent=0,2"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return sweep_dir
+
+
+def test_report_tables_and_plots(weight_sweep, tmp_path):
+    from sldstar.pipelines.report import report
+
+    result = report([weight_sweep], tmp_path / "report")
+    assert [j.status for j in result["jobs"]] == ["ok", "ok"]
+    md = (tmp_path / "report" / "jobs.md").read_text()
+    assert "solver.weight_exponent=0" in md and "solver.weight_exponent=2" in md
+    csv_lines = (tmp_path / "report" / "jobs.csv").read_text().splitlines()
+    assert csv_lines[0].startswith("job,status,recall_5cm_5deg") and len(csv_lines) == 3
+    assert (tmp_path / "report" / "accuracy_vs_speed.png").stat().st_size > 1000
+    assert (tmp_path / "report" / "label_quality.png").exists()
+    # the second job re-solved from the first job's cached detections
+    import json
+
+    metrics = [json.loads((j.folder / "metrics.json").read_text()) for j in result["jobs"]]
+    assert metrics[1]["predictions_cached"] is True
+
+
+def test_report_lists_failed_job(tiny_prepared, data_dir, tmp_path):
+    from sldstar.pipelines.report import main
+
+    # 400 landmarks in one network do not exist in the 80-landmark tiny scene: that job fails.
+    sweep_dir, proc = _sweep(tmp_path, data_dir, "failing", ["ensemble=20x1,400x1"])
+    assert proc.returncode != 0 and "needs 400 landmarks" in proc.stderr
+    out = subprocess.run([sys.executable, str(ROOT / "src" / "report.py"), str(sweep_dir)], capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "1 of 2 jobs have no metrics" in out.stdout and "ensemble=400x1: failed" in out.stdout
+    del main
