@@ -1,0 +1,302 @@
+"""The landmark detectors: SLD* (Do & Sinha, 3DV 2024) and the SLD baseline (Do et al., CVPR 2022).
+
+Both are plain ``nn.Module``s built from plain hyper-parameters, so that ``build_detector(**model.config)``
+rebuilds the same network (a LightningModule saves ``config`` as its hparams). Input: images (B, 3, H, W), float
+RGB in [0, 1]. Output: raw heatmaps (B, L, ceil(H / s), ceil(W / s)) with ``s = model.output_stride``; heatmap
+pixel (i, j) is the input pixel (s * j, s * i) as the official code maps it (spec 7, step 5).
+
+- ``SLDStar`` (spec 5): EfficientNet-Lite0, stride surgery to 1/8 (320 ch), 4 x 80 dilated branches, a 1x1
+  conv to L maps, no upsampling. 2,958,848 + 922,560 + 321 L parameters (3,921,533 for L = 125).
+  ``SLDStar(output_stride=4)`` is the public EfficientNet "SLD" of the [main] branch (spec 11).
+- ``SLD`` (paper sec. 3): ResNet-18 features at 1/4 with 512 channels, 4 x 128 dilated branches, a 1x1 conv to
+  low-resolution heatmaps at 1/4, then a learned transposed-conv upsampling to 1/2; ``output_stride`` = 2.
+"""
+
+from __future__ import annotations
+
+import inspect
+import os
+import re
+from collections.abc import Mapping, Sequence
+
+import torch
+from torch import nn
+
+from sldstar.models.backbones import FeatureBackbone, ModelConfigError, build_backbone
+from sldstar.models.heads import DilatedHead, HeatmapOutput, UpsamplingHead, _positive_int, as_dilations
+
+NORMALIZE_MODES = ("none", "imagenet", "backbone")
+
+# timm.data.IMAGENET_DEFAULT_MEAN / _STD, restated so that the choice is visible here.
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+class InputNormalization(nn.Module):
+    """Per-channel ``(x - mean) / std`` of images in [0, 1], or the identity.
+
+    Modes: ``"none"`` (the official code feeds [0, 1] images as they are), ``"imagenet"`` (torchvision's ImageNet
+    mean/std) or ``"backbone"`` (the mean/std the timm weights were trained with: 0.5/0.5 for the ``tf_*`` models).
+    The constants are non-persistent buffers: they follow ``.to(device)`` but stay out of the state_dict.
+    """
+
+    def __init__(self, mode: str = "none", backbone_cfg: Mapping | None = None):
+        super().__init__()
+        if mode not in NORMALIZE_MODES:
+            raise ModelConfigError(f"normalize_input must be one of {NORMALIZE_MODES}, got {mode!r}")
+        self.mode = mode
+        if mode == "none":
+            return
+        if mode == "imagenet":
+            mean, std = IMAGENET_MEAN, IMAGENET_STD
+        else:
+            cfg = backbone_cfg or {}
+            if "mean" not in cfg or "std" not in cfg:
+                raise ModelConfigError("normalize_input='backbone' needs the backbone's pretrained_cfg mean/std")
+            mean, std = tuple(cfg["mean"]), tuple(cfg["std"])
+        self.register_buffer("mean", torch.tensor(mean, dtype=torch.float32).view(1, -1, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std, dtype=torch.float32).view(1, -1, 1, 1), persistent=False)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        if self.mode == "none":
+            return images
+        return (images - self.mean.to(images.dtype)) / self.std.to(images.dtype)
+
+    def extra_repr(self) -> str:
+        return f"mode={self.mode!r}"
+
+
+def _check_images(images: torch.Tensor) -> None:
+    if not isinstance(images, torch.Tensor) or images.ndim != 4 or images.shape[1] != 3:
+        shape = tuple(images.shape) if isinstance(images, torch.Tensor) else type(images).__name__
+        raise ModelConfigError(f"expected images of shape (B, 3, H, W), got {shape}")
+    if not images.is_floating_point():
+        raise ModelConfigError(f"expected float images in [0, 1], got dtype {images.dtype}")
+
+
+class _Detector(nn.Module):
+    """Shared bookkeeping: the constructor arguments as a plain, YAML-friendly ``config`` dict."""
+
+    architecture: str = ""
+
+    def _remember_config(self, arguments: Mapping) -> None:
+        config = {"architecture": self.architecture}
+        for key, value in arguments.items():
+            if isinstance(value, tuple):
+                value = list(value)  # lists survive YAML hparams files, tuples become !!python/tuple
+            elif isinstance(value, os.PathLike):
+                value = os.fspath(value)
+            config[key] = value
+        self._config = config
+
+    @property
+    def config(self) -> dict:
+        """The constructor arguments (plus ``architecture``): ``build_detector(**model.config)`` rebuilds it."""
+        return dict(self._config)
+
+
+class SLDStar(_Detector):
+    """SLD* (spec 5): backbone features at 1/8 -> DilatedHead -> 1x1 conv -> L raw heatmaps, no upsampling.
+
+    forward(images (B, 3, H, W) float in [0, 1]) -> heatmaps (B, L, ceil(H / 8), ceil(W / 8)), e.g. 44 x 80 for
+    a 352 x 640 image. Attributes: ``num_landmarks``, ``output_stride`` (stride of the heatmaps, = the backbone's),
+    ``backbone`` (FeatureBackbone), ``head`` (DilatedHead), ``output`` (HeatmapOutput).
+    """
+
+    architecture = "sldstar"
+
+    def __init__(
+        self,
+        num_landmarks: int,
+        backbone: str = "tf_efficientnet_lite0",
+        output_stride: int = 8,
+        branch_channels: int = 80,
+        dilations: Sequence[int] = (1, 2, 3, 4),
+        pretrained: bool = False,
+        stride_mode: str = "surgery",
+        normalize_input: str = "none",
+        pretrained_file: str | None = None,
+    ):
+        super().__init__()
+        self.num_landmarks = _positive_int(num_landmarks, "num_landmarks")
+        dilations = as_dilations(dilations)
+        self._remember_config(
+            dict(
+                num_landmarks=num_landmarks, backbone=backbone, output_stride=output_stride,
+                branch_channels=branch_channels, dilations=dilations, pretrained=bool(pretrained),
+                stride_mode=stride_mode, normalize_input=normalize_input, pretrained_file=pretrained_file,
+            )
+        )  # fmt: skip
+        self.backbone: FeatureBackbone = build_backbone(
+            backbone, pretrained=pretrained, output_stride=output_stride, stride_mode=stride_mode,
+            pretrained_file=pretrained_file,
+        )  # fmt: skip
+        self.normalize = InputNormalization(normalize_input, self.backbone.pretrained_cfg)
+        self.head = DilatedHead(self.backbone.out_channels, branch_channels, dilations)
+        self.output = HeatmapOutput(self.head.out_channels, self.num_landmarks)
+        self.output_stride = self.backbone.output_stride
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        _check_images(images)
+        return self.output(self.head(self.backbone(self.normalize(images))))
+
+
+class SLD(_Detector):
+    """The SLD baseline (paper sec. 3, spec 11): features at 1/4 -> dilated head -> 1x1 conv -> low-res
+    heatmaps at 1/4 -> learned x2 upsampling (UpsamplingHead) -> heatmaps at 1/2.
+
+    ``output_stride`` (the constructor argument) is the stride of the BACKBONE features (4); the attribute
+    ``output_stride`` is the stride of the returned heatmaps: ``output_stride / 2`` with ``upsample`` (the
+    default, 2), else the feature stride. ``feature_stride`` keeps the backbone's. If the backbone's channel
+    count differs from ``feature_channels`` (e.g. 320 for EfficientNet-Lite0), a ``Conv1x1 (no bias) -> BN ->
+    ReLU`` adapter maps it to ``feature_channels`` (512); ResNet-18's layer4 has 512 and needs none.
+    ``upsample_channels`` is the transposed conv's width (default: the head's output channels, as in the
+    official resolution-2 head). ``upsample=False`` gives the "no upsampling layer" ablation.
+
+    forward(images (B, 3, H, W)) -> heatmaps (B, L, 2 * ceil(H / 4), 2 * ceil(W / 4)), 176 x 320 for 352 x 640.
+    ``forward_multiscale`` also returns the low-resolution heatmaps.
+    """
+
+    architecture = "sld"
+
+    def __init__(
+        self,
+        num_landmarks: int,
+        backbone: str = "resnet18",
+        output_stride: int = 4,
+        feature_channels: int = 512,
+        branch_channels: int = 128,
+        dilations: Sequence[int] = (1, 2, 3, 4),
+        upsample: bool = True,
+        upsample_channels: int | None = None,
+        pretrained: bool = False,
+        stride_mode: str = "surgery",
+        normalize_input: str = "none",
+        pretrained_file: str | None = None,
+    ):
+        super().__init__()
+        self.num_landmarks = _positive_int(num_landmarks, "num_landmarks")
+        feature_channels = _positive_int(feature_channels, "feature_channels")
+        dilations = as_dilations(dilations)
+        self._remember_config(
+            dict(
+                num_landmarks=num_landmarks, backbone=backbone, output_stride=output_stride,
+                feature_channels=feature_channels, branch_channels=branch_channels, dilations=dilations,
+                upsample=bool(upsample), upsample_channels=upsample_channels, pretrained=bool(pretrained),
+                stride_mode=stride_mode, normalize_input=normalize_input, pretrained_file=pretrained_file,
+            )
+        )  # fmt: skip
+        self.backbone: FeatureBackbone = build_backbone(
+            backbone, pretrained=pretrained, output_stride=output_stride, stride_mode=stride_mode,
+            pretrained_file=pretrained_file,
+        )  # fmt: skip
+        self.normalize = InputNormalization(normalize_input, self.backbone.pretrained_cfg)
+        if self.backbone.out_channels == feature_channels:
+            self.adapter = nn.Identity()
+        else:
+            self.adapter = nn.Sequential(
+                nn.Conv2d(self.backbone.out_channels, feature_channels, kernel_size=1, bias=False),
+                nn.BatchNorm2d(feature_channels),
+                nn.ReLU(inplace=True),
+            )
+        self.head = DilatedHead(feature_channels, branch_channels, dilations)
+        self.low_res_output = HeatmapOutput(self.head.out_channels, self.num_landmarks)
+        self.upsampling = (
+            UpsamplingHead(self.head.out_channels, self.num_landmarks, upsample_channels) if upsample else None
+        )
+        self.feature_stride = self.backbone.output_stride
+        if upsample and self.feature_stride % 2:
+            raise ModelConfigError(f"SLD upsampling needs an even feature stride, got {self.feature_stride}")
+        self.output_stride = self.feature_stride // 2 if upsample else self.feature_stride
+
+    def forward_multiscale(self, images: torch.Tensor) -> dict[int, torch.Tensor]:
+        """{stride: heatmaps}: the low-res maps at ``feature_stride`` and, with upsampling, the final ones."""
+        _check_images(images)
+        features = self.head(self.adapter(self.backbone(self.normalize(images))))
+        low_res = self.low_res_output(features)
+        out = {self.feature_stride: low_res}
+        if self.upsampling is not None:
+            out[self.output_stride] = self.upsampling(features, low_res)
+        return out
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.forward_multiscale(images)[self.output_stride]
+
+
+DETECTORS: dict[str, type[_Detector]] = {"sldstar": SLDStar, "sld": SLD}
+
+
+def build_detector(architecture: str = "sldstar", **kwargs) -> SLDStar | SLD:
+    """Build a detector from plain hyper-parameters: ``build_detector("sldstar", num_landmarks=125, ...)``.
+
+    ``build_detector(**model.config)`` rebuilds the same network. Unknown architectures or arguments raise
+    ModelConfigError naming the accepted ones.
+    """
+    if architecture not in DETECTORS:
+        raise ModelConfigError(f"unknown detector architecture {architecture!r}; expected one of {sorted(DETECTORS)}")
+    cls = DETECTORS[architecture]
+    parameters = inspect.signature(cls.__init__).parameters
+    accepted = [name for name in parameters if name != "self"]
+    unknown = sorted(set(kwargs) - set(accepted))
+    if unknown:
+        raise ModelConfigError(f"{architecture}: unknown argument(s) {unknown}; accepted: {accepted}")
+    missing = [
+        n for n, p in parameters.items() if n != "self" and p.default is inspect.Parameter.empty and n not in kwargs
+    ]
+    if missing:
+        raise ModelConfigError(f"{architecture}: missing required argument(s) {missing}")
+    return cls(**kwargs)
+
+
+def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
+    """Number of parameter scalars (BN running statistics are buffers and not counted)."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# released checkpoints of the official code
+
+# Official EfficientNetSLD key prefix -> SLDStar key prefix (spec 5.1 table and 5.2 key list). The official
+# backbone is geffnet tf_efficientnet_lite0 cut into layer1..4; ``layer1.2`` is its parameter-free ReLU6.
+_OFFICIAL_PREFIXES = (
+    ("pretrained.layer1.0.", "backbone.body.conv_stem."),
+    ("pretrained.layer1.1.", "backbone.body.bn1."),
+    ("pretrained.layer1.3.", "backbone.body.blocks.0."),
+    ("pretrained.layer1.4.", "backbone.body.blocks.1."),
+    ("pretrained.layer2.0.", "backbone.body.blocks.2."),
+    ("pretrained.layer3.0.", "backbone.body.blocks.3."),
+    ("pretrained.layer3.1.", "backbone.body.blocks.4."),
+    ("pretrained.layer4.0.", "backbone.body.blocks.5."),
+    ("pretrained.layer4.1.", "backbone.body.blocks.6."),
+    ("heatmap_outputs_res1.0.", "output.conv."),
+)
+_OFFICIAL_ASPP = re.compile(r"^aspp\.0\.aspp_d(\d+)\.(.*)$")
+
+
+def convert_official_state_dict(state_dict: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Rename the keys of an official ``EfficientNetSLD`` state_dict (e.g. a released ``model-best_median.ckpt``)
+    to those of ``SLDStar(backbone="tf_efficientnet_lite0", dilations=(1, 2, 3, 4))`` (spec 5.2).
+
+    The official head's ``aspp_d<k>`` is the branch of the k-th dilation. A ``module.`` prefix (DataParallel) is
+    dropped. Keys of the unused resolution-2 head (``heatmap_*_res2``, only saved when ds = 2) or any other
+    unknown key raise ModelConfigError. Load the result with ``model.load_state_dict(..., strict=True)`` into a
+    model built with the same ``output_stride`` as the checkpoint's training (8 for the 3DV'24 release).
+    """
+    converted = {}
+    unknown = []
+    for key, value in state_dict.items():
+        name = key[len("module.") :] if key.startswith("module.") else key
+        new = None
+        for old_prefix, new_prefix in _OFFICIAL_PREFIXES:
+            if name.startswith(old_prefix):
+                new = new_prefix + name[len(old_prefix) :]
+                break
+        if new is None and (match := _OFFICIAL_ASPP.match(name)):
+            new = f"head.branches.{int(match.group(1)) - 1}.{match.group(2)}"
+        if new is None:
+            unknown.append(key)
+        else:
+            converted[new] = value
+    if unknown:
+        raise ModelConfigError(f"not an official EfficientNetSLD (ds 4 or 8) state_dict; unknown keys: {unknown[:8]}")
+    return converted
