@@ -46,10 +46,15 @@ class LandmarkDetectorModule(L.LightningModule):
             raise ValueError(f"{len(landmark_ids)} landmark ids but {len(landmarks_xyz)} landmark coordinates")
         optim = {**DEFAULT_OPTIM, **(optim or {})}
         detection = {**DEFAULT_DETECTION, **(detection or {})}
-        self.save_hyperparameters({"model": dict(model), "landmark_ids": landmark_ids, "landmarks_xyz": landmarks_xyz,
+        # Pretrained weights are only an initialisation: a checkpoint carries the trained weights, so restoring it
+        # must not try to fetch them again (offline machines).
+        saved_model = {**dict(model), "pretrained": False,
+                       "initialized_from_pretrained": bool(model.get("pretrained", False))}
+        self.save_hyperparameters({"model": saved_model, "landmark_ids": landmark_ids, "landmarks_xyz": landmarks_xyz,
                                    "image_size": [int(s) for s in image_size], "optim": optim,
                                    "detection": detection, "scene": dict(scene or {})})
-        self.net = build_detector(num_landmarks=len(landmark_ids), **model)
+        net_kwargs = {k: v for k, v in model.items() if k != "initialized_from_pretrained"}
+        self.net = build_detector(num_landmarks=len(landmark_ids), **net_kwargs)
         self.output_stride = int(self.net.output_stride)
         self._val_errors: list[torch.Tensor] = []
         self._val_counts = torch.zeros(4, dtype=torch.long)
