@@ -104,3 +104,20 @@ def test_resolve_with_other_exponent_uses_cached_predictions(trained, tmp_path):
     assert (tmp_path / "metrics.json").exists() and (tmp_path / "poses.txt").exists()
     lines = (tmp_path / "poses.txt").read_text().splitlines()
     assert lines[0].startswith("# image_name") and len(lines) == 1 + m["num_images"]
+
+
+def test_released_labels_are_read_as_they_are(tiny_prepared, tiny_overrides):
+    from sldstar.pipelines.prepare import prepare_from_config
+    from sldstar.scene.indoor6 import SceneFormatError, write_landmarks, write_visibility
+
+    scene = tiny_prepared.scene
+    write_landmarks(scene.landmarks_dir / "landmarks-30v10.txt", tiny_prepared.landmarks[:30])
+    write_visibility(scene.landmarks_dir / "visibility-30v10_depth_normal.txt",
+                     tiny_prepared.visibility("mesh")[:30])
+    overrides = [*tiny_overrides[:2], "visibility=release", "visibility.landmark_file=landmarks-30v10.txt",
+                 "visibility.visibility_file=visibility-30v10_depth_normal.txt"]
+    p = prepare_from_config(compose_config("prepare", overrides))
+    assert p.num_landmarks == 30 and p.visibility("file").shape == (30, scene.num_images)
+    write_visibility(scene.landmarks_dir / "visibility-30v10_depth_normal.txt", np.zeros((30, 3), bool))
+    with pytest.raises(SceneFormatError, match="visibility-30v10_depth_normal.txt: expected 30 rows"):
+        prepare_from_config(compose_config("prepare", overrides))

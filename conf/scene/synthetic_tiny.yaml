@@ -17,9 +17,10 @@ generator:
   images_per_train_session: 10
   images_per_eval_session: 4
   sfm: oracle
-  oracle_num_points: 1500
+  oracle_num_points: 3000
 selection:
   min_track_length: 3
+  min_angular_span: 0.05
   initial_radius: 0.5
 alignment:
   min_point_track_length: 3

@@ -347,12 +347,22 @@ def prepare_scene(scene_cfg, sources=VISIBILITY_SOURCES, params: dict | None = N
     return prepared
 
 
+def released_labels(scene_cfg, vis_cfg) -> PreparedScene:
+    """Landmarks and visibility shipped with a downloaded Indoor-6 scene (visibility=release), used as they are."""
+    scene = ensure_scene(scene_cfg)
+    lm_path = scene.landmarks_dir / vis_cfg.landmark_file
+    vis_path = scene.landmarks_dir / vis_cfg.visibility_file
+    num = len(read_landmarks(lm_path))
+    read_visibility(vis_path, shape=(num, scene.num_images))  # validate the shape once, with a clear error
+    return PreparedScene(scene, num, lm_path.stem.split("-", 1)[1], lm_path, {"file": vis_path})
+
+
 def prepare_from_config(cfg: DictConfig) -> PreparedScene:
     """Preparation as configured in a train/prepare config (the selected visibility source always included)."""
     vis = cfg.visibility
-    sources = list(dict.fromkeys([*cfg.prepare.sources, vis.source]))
     if vis.source == "file":
-        sources.remove("file")
+        return released_labels(cfg.scene, vis)
+    sources = list(dict.fromkeys([*cfg.prepare.sources, vis.source]))
     params = {vis.source: _plain(vis.params)}
     return prepare_scene(cfg.scene, sources, params, label_quality=cfg.prepare.label_quality,
                          pictures=cfg.prepare.pictures)
