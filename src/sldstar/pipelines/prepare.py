@@ -279,8 +279,7 @@ def visibility_stage(scene, source, num, tag, lm_path, sfm_vis_path, lm_key, mes
 
 def label_quality_stage(prepared: PreparedScene, scene_cfg: dict) -> Path | None:
     from sldstar.scene.synthetic import ground_truth_mesh_path
-    from sldstar.visibility.mesh_visibility import MeshVisibilityConfig, mesh_visibility
-    from sldstar.visibility.quality import label_quality, quality_table
+    from sldstar.visibility.quality import GT_MAX_OFFSET_M, ground_truth_visibility, label_quality, quality_table
     from sldstar.visibility.tsdf import read_mesh
 
     scene = prepared.scene
@@ -294,23 +293,23 @@ def label_quality_stage(prepared: PreparedScene, scene_cfg: dict) -> Path | None
 
     def compute():
         K, R, t, W, H = camera_arrays(scene)
-        # Ground truth: the exact mesh with tight tolerances (1 cm depth agreement, front-facing).
-        gt_cfg = MeshVisibilityConfig(**GROUND_TRUTH_VISIBILITY)
-        truth = mesh_visibility(read_mesh(gt_mesh), prepared.landmarks, K, R, t, W, H, gt_cfg)
+        truth, offset = ground_truth_visibility(read_mesh(gt_mesh), prepared.landmarks, K, R, t, W, H)
+        log.info("ground truth: %d of %d landmarks within %.0f cm of the true surface (median offset %.1f mm)",
+                 (offset <= GT_MAX_OFFSET_M).sum(), len(offset), 100 * GT_MAX_OFFSET_M, 1000 * np.median(offset))
         train = scene.split_indices("train")
         rows = {s: label_quality(prepared.visibility(s), truth, columns=train) for s in prepared.visibility_paths}
         table = quality_table(rows)
         atomic_write_text(out, f"# Label quality on {scene.name} (train images, vs ground-truth visibility)\n\n"
-                               f"{table}\n")
+                               f"{table}\n\nGround truth: landmarks snapped to the exact mesh (median offset "
+                               f"{1000 * np.median(offset):.1f} mm; {(offset > GT_MAX_OFFSET_M).sum()} farther than "
+                               f"{100 * GT_MAX_OFFSET_M:.0f} cm count as visible nowhere), unoccluded and "
+                               "front-facing.\n")
         scalars = {s: {k: v for k, v in r.items() if np.ndim(v) == 0} for s, r in rows.items()}
         atomic_write_text(out.with_suffix(".json"), json.dumps(scalars, default=float, indent=1))
 
     run_stage("label_quality", [out], key, compute)
     print(out.read_text())
     return out
-
-
-GROUND_TRUTH_VISIBILITY = {"depth_tolerance_m": 0.01, "depth_tolerance_rel": 0.0}
 
 
 # ----------------------------------------------------------------------------------------------

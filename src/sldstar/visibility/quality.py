@@ -74,3 +74,34 @@ def quality_table(metrics_by_source: dict[str, dict]) -> str:
         lines.append(f"| {source} | {_fmt(q['precision'])} | {_fmt(q['recall'])} | {_fmt(q['f1'])} | {q['tp']} | "
                      f"{q['fp']} | {q['fn']} | {_fmt(q['mean_positives_per_landmark'], 1)} |")
     return "\n".join(lines) + "\n"
+
+
+# Ground truth for label quality: a landmark counts as a real surface point if it lies within this distance of
+# the exact mesh (SfM triangulation noise is a few mm; points farther off are mislocated and every "visible"
+# label of them is wrong), and is then visible where its closest surface point is unoccluded and front-facing.
+GT_MAX_OFFSET_M = 0.05
+GT_DEPTH_TOLERANCE_M = 0.02
+GT_MAX_NORMAL_ANGLE_DEG = 85.0
+
+
+def ground_truth_visibility(gt_mesh, landmarks_N3, K, R, t, width, height,
+                            max_offset_m: float = GT_MAX_OFFSET_M) -> tuple[np.ndarray, np.ndarray]:
+    """Exact visibility of landmarks against the true mesh of a synthetic scene.
+
+    Each landmark is snapped to its closest point on the mesh; landmarks farther than ``max_offset_m`` are
+    visible nowhere. The snapped points are tested with :func:`mesh_visibility` and tight tolerances.
+    Returns (visibility (N, M) bool, distance of each landmark to the surface (N,) in metres).
+    """
+    import open3d as o3d
+
+    from sldstar.visibility.mesh_visibility import MeshRaycaster, MeshVisibilityConfig, mesh_visibility
+
+    caster = MeshRaycaster(gt_mesh)
+    closest = caster.scene.compute_closest_points(o3d.core.Tensor(np.asarray(landmarks_N3, np.float32)))
+    snapped = closest["points"].numpy().astype(np.float64)
+    offset = np.linalg.norm(snapped - landmarks_N3, axis=1)
+    cfg = MeshVisibilityConfig(depth_tolerance_m=GT_DEPTH_TOLERANCE_M, depth_tolerance_rel=0.0,
+                               max_normal_angle_deg=GT_MAX_NORMAL_ANGLE_DEG)
+    vis = mesh_visibility(caster, snapped, K, R, t, width, height, cfg)
+    vis &= (offset <= max_offset_m)[:, None]
+    return vis, offset
