@@ -148,7 +148,8 @@ def test_pixel_rays_pass_through_colmap_pixel_centres():
 # Determinism and caching
 # ----------------------------------------------------------------------------------------------
 
-SMALL = dict(num_train_sessions=1, num_val_sessions=0, images_per_train_session=3, images_per_eval_session=2)
+SMALL = dict(num_train_sessions=1, num_val_sessions=0, images_per_train_session=3, images_per_eval_session=2,
+             width=128, height=96, texels_per_metre=40)
 
 
 def scene_bytes(scene: Indoor6Scene) -> dict[str, bytes]:
@@ -393,3 +394,16 @@ def test_refuses_to_replace_a_folder_it_did_not_generate(tmp_path):
     with pytest.raises(FileExistsError, match="not a generated synthetic scene"):
         generate_quietly(tiny_config(**SMALL), tmp_path, "mine")
     assert (tmp_path / "mine" / "images" / "photo.jpg").read_bytes() == b"precious"
+
+
+def test_supersampling_antialiases_images_but_keeps_the_pixel_centre_depth(tmp_path):
+    plain = generate_quietly(tiny_config(**SMALL), tmp_path / "plain", "s")
+    smooth = generate_quietly(tiny_config(**SMALL, supersample=2), tmp_path / "smooth", "s")
+    for name in plain.image_names:
+        # Same poses, same pixel-centre depth (hence the same simulated monocular depth, bit for bit).
+        assert (monocular_depth_path(plain, name).read_bytes() == monocular_depth_path(smooth, name).read_bytes())
+        a = cv2.imread(str(plain.image_path(name))).astype(np.float64)
+        b = cv2.imread(str(smooth.image_path(name))).astype(np.float64)
+        assert 0.5 < np.abs(a - b).mean() < 25  # anti-aliased, not a different picture
+        # Averaging 2x2 samples removes high-frequency energy (aliasing): the Laplacian gets weaker.
+        assert cv2.Laplacian(b, cv2.CV_64F).std() < cv2.Laplacian(a, cv2.CV_64F).std()

@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 
 from sldstar.io_utils import atomic_write_bytes, atomic_write_text, config_hash
+from sldstar.scene.colmap import oracle_model, reconstruct_with_known_poses, write_model
 from sldstar.scene.indoor6 import (
     Indoor6Scene,
     Intrinsics,
@@ -48,9 +49,11 @@ from sldstar.scene.synthetic.config import SyntheticSceneConfig
 from sldstar.scene.synthetic.depth import simulate_monocular_depth
 from sldstar.scene.synthetic.lighting import SessionLighting, sample_session_lighting
 from sldstar.scene.synthetic.render import Raycaster, Renderer, visible_points
+from sldstar.scene.synthetic.statistics import scene_statistics
 from sldstar.scene.synthetic.textures import TextureAtlas, make_texture
 from sldstar.scene.synthetic.trajectory import Coverage, Trajectory, plan_trajectory
 from sldstar.scene.synthetic.world import World, WorldGenerationError, build_world
+from sldstar.visibility.tsdf import write_mesh
 
 log = logging.getLogger(__name__)
 
@@ -84,9 +87,14 @@ def ground_truth_mesh_path(root: str | os.PathLike, scene: str) -> Path:
     return ground_truth_dir(root, scene) / "mesh.ply"
 
 
+def monocular_depth_name(image_name: str) -> str:
+    """``image-XXXXXX.color.jpg`` -> ``image-XXXXXX.color.npy``, the file name of its monocular depth map."""
+    return image_name.replace(".jpg", ".npy")
+
+
 def monocular_depth_path(scene: Indoor6Scene, image_name: str) -> Path:
     """``<scene>/depth/image-XXXXXX.color.npy``: the simulated (unaligned) monocular depth of an image."""
-    return scene.depth_dir / image_name.replace(".jpg", ".npy")
+    return scene.depth_dir / monocular_depth_name(image_name)
 
 
 def scene_config_hash(cfg: SyntheticSceneConfig) -> str:
@@ -224,8 +232,6 @@ def _encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:
 
 def _oracle_sfm(world: World, caster: Raycaster, cfg: SyntheticSceneConfig, names, K, R, t):
     """ORACLE SfM, FOR UNIT TESTS ONLY: points sampled on the true mesh, observed where truly visible."""
-    from sldstar.scene.colmap import oracle_model
-
     rng = _rng(cfg, _STREAM_ORACLE)
     pts, normals, _ = world.sample_surface_points(cfg.oracle_num_points, rng)
     vis = np.stack([visible_points(caster, pts, normals, K, R[i], t[i], cfg.width, cfg.height)
@@ -239,8 +245,6 @@ def _oracle_sfm(world: World, caster: Raycaster, cfg: SyntheticSceneConfig, name
 def _run_sfm(world: World, caster: Raycaster, cfg: SyntheticSceneConfig, tmp_root: Path, name: str,
              train: list[tuple[str, str]], K: np.ndarray, R: np.ndarray, t: np.ndarray, progress: bool):
     """Sparse model of the train images into ``<tmp_root>/indoor6-colmap/<name>-tr/sparse/0``."""
-    from sldstar.scene.colmap import reconstruct_with_known_poses, write_model
-
     out_dir = _colmap_dir(tmp_root, name) / "sparse" / "0"
     colmap_names = [c for _, c in train]
     if cfg.sfm == "oracle":
@@ -303,7 +307,7 @@ def _generate_into(cfg: SyntheticSceneConfig, tmp_root: Path, name: str, progres
         write_intrinsics(f"{stem}intrinsics.txt",
                          Intrinsics(cfg.width, cfg.height, K[0, 0], K[0, 2], K[1, 2], 0.0, f.colmap_name))
         mono, a, b = simulate_monocular_depth(depth, cfg, _rng(cfg, _STREAM_DEPTH, k))
-        write_depth(depth_dir / f.image_name.replace(".jpg", ".npy"), mono)
+        write_depth(depth_dir / monocular_depth_name(f.image_name), mono)
         return a, b
 
     with timer("render"):
@@ -327,13 +331,9 @@ def _generate_into(cfg: SyntheticSceneConfig, tmp_root: Path, name: str, progres
                          np.stack([f.R for f in train]), np.stack([f.t for f in train]), progress)
     shutil.rmtree(tmp_root / "sfm_work", ignore_errors=True)
 
-    from sldstar.visibility.tsdf import write_mesh
-
     mesh = world.legacy_mesh(atlas.mean_colours())
     write_mesh(mesh, ground_truth_mesh_path(tmp_root, name))
     with timer("statistics"):
-        from sldstar.scene.synthetic.statistics import scene_statistics
-
         test = [f for f in frames if f.split == "test"]
         stats = scene_statistics(model, mesh, K, np.stack([f.R for f in test]), np.stack([f.t for f in test]),
                                  cfg.width, cfg.height)
