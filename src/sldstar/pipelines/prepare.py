@@ -103,11 +103,6 @@ def camera_arrays(scene: Indoor6Scene):
             np.array([f.height for f in scene.frames]))
 
 
-def mono_depth_path(scene: Indoor6Scene, image_name: str) -> Path:
-    """Monocular (unaligned) depth of an image: depth/<image>.npy, e.g. depth/image-000001.color.npy."""
-    return scene.depth_dir / image_name.replace(".jpg", ".npy")
-
-
 def _model_files(scene: Indoor6Scene) -> list[Path]:
     return sorted(scene.colmap_dir().glob("*"))
 
@@ -176,7 +171,7 @@ def depth_files(scene: Indoor6Scene) -> list[Path | None]:
     """Per frame: the monocular depth file, else the release's metric scaled_depth file, else None."""
     files = []
     for name in scene.image_names:
-        mono, scaled = mono_depth_path(scene, name), scene.depth_path(name)
+        mono, scaled = scene.mono_depth_path(name), scene.depth_path(name)
         files.append(mono if mono.exists() else scaled if scaled.exists() else None)
     return files
 

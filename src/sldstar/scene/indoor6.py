@@ -331,7 +331,12 @@ class Indoor6Scene:
         return self.landmarks_dir / f"visibility-{num}{tag}{suffix}.txt"
 
     def depth_path(self, image_name: str) -> Path:
+        """Metric depth as the Indoor-6 release ships it: depth/image-XXXXXX.color.scaled_depth.npy."""
         return self.depth_dir / image_name.replace(".jpg", ".scaled_depth.npy")
+
+    def mono_depth_path(self, image_name: str) -> Path:
+        """Monocular depth of unknown affine scale (a depth network's output): depth/image-XXXXXX.color.npy."""
+        return self.depth_dir / image_name.replace(".jpg", ".npy")
 
     def image_path(self, image_name: str) -> Path:
         return self.images_dir / image_name
