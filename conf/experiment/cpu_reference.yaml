@@ -8,6 +8,8 @@ scene:
   image_downsample: 1        # 640x360 -> 640x352
 trainer:
   max_epochs: 12
+  max_time: "00:00:30:00"   # per member: the whole run stays within ~75 minutes on 2 cores
 data:
   batch_size: 8
+  num_workers: 1
   val_max_images: 20

@@ -12,4 +12,5 @@ trainer:
 data:
   patch_size: 64
   batch_size: 4
+  num_workers: 1
   val_max_images: 20

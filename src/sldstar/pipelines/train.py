@@ -37,7 +37,7 @@ def _plain(cfg):
 def ensemble_key(cfg: DictConfig, prepared: PreparedScene) -> dict:
     """Everything that changes the trained networks (see the module docstring)."""
     trainer = {k: v for k, v in _plain(cfg.trainer).items()
-               if k in ("max_epochs", "max_steps", "limit_train_batches", "precision")}
+               if k in ("max_epochs", "max_steps", "max_time", "limit_train_batches", "precision")}
     return {"scene": {"name": cfg.scene.name, "kind": cfg.scene.kind, "downsample": cfg.scene.image_downsample,
                       "landmarks": prepared.landmarks_path.name},
             "visibility": {"source": cfg.visibility.source, "params": _plain(cfg.visibility.params),
