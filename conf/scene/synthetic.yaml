@@ -17,7 +17,9 @@ selection:
 alignment:
   min_point_track_length: 6   # paper: 50 on Indoor-6 (thousands of images); our scene has ~200 train images
   min_points_per_image: 20
-  max_mean_residual_m: 0.05
+  # Paper: 5 cm for DPT depth on Indoor-6. The generator's monocular depth carries a 2 % smooth error, i.e. a
+  # 4-6 cm mean residual at 2-3 m after alignment: 8 cm keeps ~97 % of the images and prunes the bad ones.
+  max_mean_residual_m: 0.08
 tsdf:
   voxel_size: 0.02
   sdf_trunc: 0.08

@@ -38,12 +38,18 @@ def top_view(out_path: Path, landmarks_N3: np.ndarray, sfm_xyz_P3: np.ndarray | 
         ax.scatter(v[:, 0], v[:, 1], s=0.2, c="0.75", label="dense mesh", rasterized=True)
     if sfm_xyz_P3 is not None and len(sfm_xyz_P3):
         p = sub(sfm_xyz_P3)
-        ax.scatter(p[:, 0], p[:, 1], s=0.3, c="k", alpha=0.5, label="SfM points", rasterized=True)
+        ax.scatter(p[:, 0], p[:, 1], s=0.2, c="k", alpha=0.25, label="SfM points", rasterized=True)
     if camera_centers_M3 is not None:
         ax.plot(camera_centers_M3[:, 0], camera_centers_M3[:, 1], ".", ms=2, c="tab:blue", label="train cameras")
     sc = ax.scatter(landmarks_N3[:, 0], landmarks_N3[:, 1], s=12, c=np.arange(len(landmarks_N3)), cmap="plasma",
                     edgecolors="k", linewidths=0.3, label=f"{len(landmarks_N3)} landmarks")
     fig.colorbar(sc, ax=ax, shrink=0.7, label="selection order")
+    # Frame the scene, not the few far-off SfM outliers: landmarks and cameras plus a margin.
+    framed = [landmarks_N3[:, :2]] + ([camera_centers_M3[:, :2]] if camera_centers_M3 is not None else [])
+    extent = np.concatenate(framed)
+    lo, hi = extent.min(0) - 0.5, extent.max(0) + 0.5
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")

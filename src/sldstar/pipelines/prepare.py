@@ -242,10 +242,12 @@ def visibility_stage(scene, source, num, tag, lm_path, sfm_vis_path, lm_key, mes
 
     if source == "sfm":
         return sfm_vis_path
-    path = scene.visibility_path(num, tag, f"_{source}")
     K, R, t, W, H = camera_arrays(scene)
     mesh_path, depth, mesh_key = mesh_info
     key = {"source": source, "params": params, "landmarks": config_hash(lm_key), "mesh": config_hash(mesh_key)}
+    # The label file name carries a hash of what made it, so labels from other mesh or threshold settings never
+    # overwrite each other and a trained ensemble (keyed by this name) always knows which labels it saw.
+    path = scene.visibility_path(num, tag, f"_{source}-{config_hash(key)[:6]}")
 
     def compute():
         landmarks = read_landmarks(lm_path)
@@ -274,7 +276,13 @@ def visibility_stage(scene, source, num, tag, lm_path, sfm_vis_path, lm_key, mes
 
 def label_quality_stage(prepared: PreparedScene, scene_cfg: dict) -> Path | None:
     from sldstar.scene.synthetic import ground_truth_mesh_path
-    from sldstar.visibility.quality import GT_MAX_OFFSET_M, ground_truth_visibility, label_quality, quality_table
+    from sldstar.visibility.quality import (
+        GT_MAX_OFFSET_M,
+        ground_truth_visibility,
+        label_quality,
+        mesh_accuracy,
+        quality_table,
+    )
     from sldstar.visibility.tsdf import read_mesh
 
     scene = prepared.scene
@@ -284,7 +292,7 @@ def label_quality_stage(prepared: PreparedScene, scene_cfg: dict) -> Path | None
         return None
     out = scene.scene_dir / "reports" / f"label_quality-{prepared.num_landmarks}{prepared.tag}.md"
     key = {"sources": {s: fingerprint([p]) for s, p in prepared.visibility_paths.items()},
-           "gt": fingerprint([gt_mesh])}
+           "gt": fingerprint([gt_mesh]), "mesh": fingerprint([prepared.mesh_path] if prepared.mesh_path else [])}
 
     def compute():
         K, R, t, W, H = camera_arrays(scene)
@@ -300,6 +308,12 @@ def label_quality_stage(prepared: PreparedScene, scene_cfg: dict) -> Path | None
                                f"{100 * GT_MAX_OFFSET_M:.0f} cm count as visible nowhere), unoccluded and "
                                "front-facing.\n")
         scalars = {s: {k: v for k, v in r.items() if np.ndim(v) == 0} for s, r in rows.items()}
+        if prepared.mesh_path is not None:
+            acc = mesh_accuracy(read_mesh(prepared.mesh_path), read_mesh(gt_mesh))
+            scalars["mesh_accuracy"] = acc
+            text = out.read_text() + (f"\nDense mesh vs the true surface: median {100 * acc['median_m']:.1f} cm, "
+                                      f"90 % within {100 * acc['p90_m']:.1f} cm ({acc['num_vertices']} vertices).\n")
+            atomic_write_text(out, text)
         atomic_write_text(out.with_suffix(".json"), json.dumps(scalars, default=float, indent=1))
 
     run_stage("label_quality", [out], key, compute)

@@ -230,7 +230,7 @@ def plot_label_quality(jobs: list[Job], out: Path) -> Path | None:
         return None
     data = json.loads(sorted(reports, key=lambda p: p.stat().st_mtime)[-1].read_text())
     plt = _plt()
-    sources = list(data)
+    sources = [s for s in data if "precision" in data[s]]
     x = np.arange(len(sources))
     fig, ax = plt.subplots(figsize=(5, 3.5), dpi=120)
     ax.bar(x - 0.2, [data[s]["precision"] for s in sources], 0.4, label="precision")

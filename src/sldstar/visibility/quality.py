@@ -105,3 +105,16 @@ def ground_truth_visibility(gt_mesh, landmarks_N3, K, R, t, width, height,
     vis = mesh_visibility(caster, snapped, K, R, t, width, height, cfg)
     vis &= (offset <= max_offset_m)[:, None]
     return vis, offset
+
+
+def mesh_accuracy(mesh, gt_mesh) -> dict:
+    """Distances (metres) from the vertices of a reconstructed mesh to the true surface: median, mean, 90 %."""
+    import open3d as o3d
+
+    from sldstar.visibility.mesh_visibility import MeshRaycaster
+
+    gt = MeshRaycaster(gt_mesh)
+    vertices = np.asarray(mesh.vertices, dtype=np.float32)
+    d = gt.scene.compute_distance(o3d.core.Tensor(vertices)).numpy().astype(np.float64)
+    return {"median_m": float(np.median(d)), "mean_m": float(d.mean()), "p90_m": float(np.quantile(d, 0.9)),
+            "num_vertices": int(len(d))}
