@@ -121,3 +121,17 @@ def test_released_labels_are_read_as_they_are(tiny_prepared, tiny_overrides):
     write_visibility(scene.landmarks_dir / "visibility-30v10_depth_normal.txt", np.zeros((30, 3), bool))
     with pytest.raises(SceneFormatError, match="visibility-30v10_depth_normal.txt: expected 30 rows"):
         prepare_from_config(compose_config("prepare", overrides))
+
+
+def test_mesh_labels_without_depth_files_fail_clearly(tiny_prepared, tmp_path):
+    import shutil
+
+    from sldstar.pipelines.prepare import mesh_stage
+    from sldstar.scene.indoor6 import Indoor6Scene
+
+    src = tiny_prepared.scene
+    shutil.copytree(src.scene_dir, tmp_path / src.name, ignore=shutil.ignore_patterns("depth"))
+    shutil.copytree(src.root / "indoor6-colmap", tmp_path / "indoor6-colmap")
+    scene = Indoor6Scene(tmp_path, src.name)
+    with pytest.raises(FileNotFoundError, match=r"depth: no depth maps found .* \(use visibility=sfm):
+        mesh_stage(scene, {"alignment": {}, "tsdf": {}}, progress=False)
