@@ -133,5 +133,5 @@ def test_mesh_labels_without_depth_files_fail_clearly(tiny_prepared, tmp_path):
     shutil.copytree(src.scene_dir, tmp_path / src.name, ignore=shutil.ignore_patterns("depth"))
     shutil.copytree(src.root / "indoor6-colmap", tmp_path / "indoor6-colmap")
     scene = Indoor6Scene(tmp_path, src.name)
-    with pytest.raises(FileNotFoundError, match=r"depth: no depth maps found .* \(use visibility=sfm):
+    with pytest.raises(FileNotFoundError, match=r"depth: no depth maps found .* \(use visibility=sfm"):
         mesh_stage(scene, {"alignment": {}, "tsdf": {}}, progress=False)
