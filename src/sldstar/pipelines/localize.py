@@ -188,7 +188,8 @@ def evaluate_ensemble(ensemble_dir, split: str = "test", solver_cfg=None, infere
     atomic_write_text(out_dir / "poses.txt", "\n".join(lines) + "\n")
     print(metrics_table(scene.name, metrics))
     if logger is not None:
-        logger.log_metrics({f"test/{k}": v for k, v in metrics.items() if isinstance(v, int | float)})
+        logger.log_metrics({f"{split}/{k}": v for k, v in metrics.items()
+                            if isinstance(v, int | float) and not isinstance(v, bool)})
     return metrics
 
 
@@ -219,9 +220,15 @@ def find_ensemble_dir(run_dir) -> Path:
 
 
 def run(cfg: DictConfig) -> float:
-    from sldstar.pipelines.train import _hydra_run_dir
+    from sldstar.pipelines.train import _hydra_run_dir, make_logger
 
-    metrics = evaluate_ensemble(find_ensemble_dir(cfg.run_dir), split=cfg.split, solver_cfg=cfg.solver,
-                                inference=cfg.inference, out_dir=Path(_hydra_run_dir()), device=cfg.device,
-                                max_images=cfg.max_images)
+    ensemble_dir = find_ensemble_dir(cfg.run_dir)
+    run_dir = Path(_hydra_run_dir())
+    logger = make_logger(cfg, run_dir, group=ensemble_dir.name, name=f"{ensemble_dir.name}-localize",
+                         job_type="localize")
+    metrics = evaluate_ensemble(ensemble_dir, split=cfg.split, solver_cfg=cfg.solver, inference=cfg.inference,
+                                out_dir=run_dir, device=cfg.device, max_images=cfg.max_images,
+                                logger=logger or None)
+    if logger:
+        logger.finalize("success")
     return metrics["recall_5cm_5deg"]

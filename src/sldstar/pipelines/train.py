@@ -61,7 +61,7 @@ def model_kwargs(cfg: DictConfig) -> dict:
     return m
 
 
-def make_logger(cfg: DictConfig, run_dir: Path, group: str, name: str):
+def make_logger(cfg: DictConfig, run_dir: Path, group: str, name: str, job_type: str = "member"):
     kind = cfg.logger.kind
     if kind == "csv":
         from lightning.pytorch.loggers import CSVLogger
@@ -77,7 +77,7 @@ def make_logger(cfg: DictConfig, run_dir: Path, group: str, name: str):
             mode = os.environ["WANDB_MODE"]
         Path(cfg.logger.save_dir).mkdir(parents=True, exist_ok=True)
         return WandbLogger(project=cfg.logger.project, save_dir=cfg.logger.save_dir, group=group, name=name,
-                           job_type="member", offline=(mode != "online"), config=_plain(cfg))
+                           job_type=job_type, offline=(mode != "online"), config=_plain(cfg))
     if kind in (None, "none"):
         return False
     raise ValueError(f"unknown logger.kind {kind!r}; expected wandb, csv or none")
@@ -189,8 +189,16 @@ def run(cfg: DictConfig):
         return None
     from sldstar.pipelines.localize import evaluate_ensemble
 
+    # The ensemble-level run: grouped with its members, holds the test metrics.
+    logger = make_logger(cfg, run_dir, group=out_dir.name, name=f"{out_dir.name}-ensemble", job_type="ensemble")
     metrics = evaluate_ensemble(out_dir, split=cfg.eval_split, solver_cfg=cfg.solver,
-                                inference=cfg.ensemble.inference, out_dir=run_dir)
+                                inference=cfg.ensemble.inference, out_dir=run_dir, logger=logger or None)
+    if logger:
+        logger.finalize("success")
+        if cfg.logger.kind == "wandb":
+            import wandb
+
+            wandb.finish()
     return metrics["recall_5cm_5deg"]
 
 
