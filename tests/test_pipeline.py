@@ -135,3 +135,24 @@ def test_mesh_labels_without_depth_files_fail_clearly(tiny_prepared, tmp_path):
     scene = Indoor6Scene(tmp_path, src.name)
     with pytest.raises(FileNotFoundError, match=r"depth: no depth maps found .* \(use visibility=sfm"):
         mesh_stage(scene, {"alignment": {}, "tsdf": {}}, progress=False)
+
+
+def test_localizer_api_and_figure(trained, tmp_path):
+    from pathlib import Path
+
+    from PIL import Image
+
+    from sldstar.localization.localizer import Localizer
+    from sldstar.scene.indoor6 import Indoor6Scene
+
+    cfg, _, run_dir = trained
+    loc = Localizer.from_run(run_dir)
+    scene = Indoor6Scene(cfg.paths.data_dir, cfg.scene.name)
+    frame = scene.frames[int(scene.split_indices("test")[0])]
+    image = np.asarray(Image.open(scene.image_path(frame.name)).convert("RGB"))
+    result = loc.localize(image, frame.K)
+    assert set(result.timings) == {"network", "detection", "solver"}
+    assert len(result.uv) == len(result.landmark_ids) == len(result.xyz) == len(result.weights)
+    assert result.success or result.reason  # a failure is reported, never raised
+    out = loc.draw(image, frame.K, result, tmp_path / "fig6.png", frame.R, frame.t)
+    assert Path(out).stat().st_size > 1000
