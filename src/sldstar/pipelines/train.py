@@ -43,7 +43,8 @@ def ensemble_key(cfg: DictConfig, prepared: PreparedScene) -> dict:
             "visibility": {"source": cfg.visibility.source, "params": _plain(cfg.visibility.params),
                            "file": prepared.visibility_paths.get(cfg.visibility.source, Path("")).name},
             "backbone": _plain(cfg.backbone), "model": _plain(cfg.model), "partition": _plain(cfg.partition),
-            "ensemble": [cfg.ensemble.landmarks_per_member, cfg.ensemble.num_members], "data": _plain(cfg.data),
+            "ensemble": [cfg.ensemble.landmarks_per_member, cfg.ensemble.num_members],
+            "data": {k: v for k, v in _plain(cfg.data).items() if k != "num_workers"},  # workers change no weights
             "optim": _plain(cfg.optim), "trainer": trainer, "seed": cfg.seed}
 
 
