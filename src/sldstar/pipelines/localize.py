@@ -173,7 +173,9 @@ def evaluate_ensemble(ensemble_dir, split: str = "test", solver_cfg=None, infere
         "peak_memory_mb": (torch.cuda.max_memory_allocated() / 2**20 if ensemble.device.type == "cuda"
                            else peak_rss_mb),
         "peak_memory_kind": "cuda_max_allocated" if ensemble.device.type == "cuda" else "process_max_rss",
-        "process_rss_before_mb": rss_before / 1024.0,
+        # On the CPU the process's max RSS is a lifetime figure: when the evaluation runs inside train.py, the
+        # training peak may dominate it. Run localize.py for the inference-only figure.
+        "peak_memory_from_earlier_work": bool(ensemble.device.type != "cuda" and peak_rss_mb <= rss_before / 1024.0),
         "predictions_cached": bool(pred["cached"]),
         "solver": {**OmegaConf.to_container(OmegaConf.create(dict(cfg.__dict__))), **detection},
         "ensemble_dir": str(ensemble_dir),
