@@ -255,12 +255,14 @@ def visibility_stage(scene, source, num, tag, lm_path, sfm_vis_path, lm_key, mes
             from sldstar.visibility.mesh_visibility import MeshVisibilityConfig, mesh_visibility
             from sldstar.visibility.tsdf import read_mesh
 
-            vis = mesh_visibility(read_mesh(mesh_path), landmarks, K, R, t, W, H, MeshVisibilityConfig(**params))
+            vis = mesh_visibility(read_mesh(mesh_path), landmarks, K, R, t, W, H, MeshVisibilityConfig(**params),
+                                  progress=True)
         elif source == "sfm_depth":
             from sldstar.visibility.sfm_depth import sfm_depth_visibility
 
             sfm_vis = read_visibility(sfm_vis_path, shape=(num, scene.num_images))
-            vis, _normals = sfm_depth_visibility(sfm_vis, landmarks, K, R, t, W, H, depth.metric, **params)
+            vis, _normals = sfm_depth_visibility(sfm_vis, landmarks, K, R, t, W, H, depth.metric, progress=True,
+                                                 **params)
         else:
             raise ValueError(f"unknown visibility source {source!r}; expected one of {VISIBILITY_SOURCES}")
         write_visibility(path, vis)
