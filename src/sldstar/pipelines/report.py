@@ -186,6 +186,7 @@ def plot_accuracy_vs_speed(jobs: list[Job], out: Path) -> Path | None:
                     xytext=(3, 3), textcoords="offset points")
     ax.set_xlabel("time per image (s)")
     ax.set_ylabel("recall at 5 cm / 5° (%)")
+    ax.set_ylim(-2, 102)  # the paper's full range, so a sweep reads the same at any recall
     ax.set_title("accuracy vs speed (marker area ~ model size)")
     ax.grid(alpha=0.3)
     with atomic_path(out) as tmp:
