@@ -18,6 +18,13 @@ from sldstar.io_utils import atomic_write_text, config_hash
 log = logging.getLogger(__name__)
 
 
+def plain_config(cfg) -> dict:
+    """A resolved plain dict of an OmegaConf config (or a copy of a plain mapping; None -> {})."""
+    from omegaconf import DictConfig, OmegaConf
+
+    return OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg or {})
+
+
 def meta_path(path: Path) -> Path:
     return path.with_name(path.name + ".meta.json")
 

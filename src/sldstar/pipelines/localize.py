@@ -28,7 +28,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from sldstar.io_utils import atomic_path, atomic_write_text, config_hash
-from sldstar.pipelines.artifacts import fingerprint
+from sldstar.pipelines.artifacts import fingerprint, plain_config
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +41,7 @@ def solver_config(solver_cfg):
     """SolverConfig from the solver config group (every key except the detection ones)."""
     from sldstar.localization.solver import SolverConfig
 
-    d = OmegaConf.to_container(solver_cfg, resolve=True) if isinstance(solver_cfg, DictConfig) else dict(solver_cfg)
+    d = plain_config(solver_cfg)
     cfg = SolverConfig(**{k: v for k, v in d.items() if k not in DETECTION_KEYS})
     cfg.validate()
     return cfg, {k: d[k] for k in DETECTION_KEYS}

@@ -22,19 +22,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from sldstar.io_utils import atomic_write_text, config_hash
 from sldstar.pipelines.artifacts import fingerprint, run_stage
+from sldstar.pipelines.artifacts import plain_config as _plain
 from sldstar.scene.indoor6 import Indoor6Scene, read_depth, read_landmarks, read_visibility, session_of
 
 log = logging.getLogger(__name__)
 
 VISIBILITY_SOURCES = ("mesh", "sfm", "sfm_depth")
-
-
-def _plain(cfg) -> dict:
-    return OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg or {})
 
 
 # ----------------------------------------------------------------------------------------------

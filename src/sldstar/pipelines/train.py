@@ -23,15 +23,12 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from sldstar.io_utils import atomic_write_text, config_hash
+from sldstar.pipelines.artifacts import plain_config as _plain
 from sldstar.pipelines.prepare import PreparedScene, prepare_from_config
 
 log = logging.getLogger(__name__)
 
 BEST_CKPT = "best.ckpt"
-
-
-def _plain(cfg):
-    return OmegaConf.to_container(cfg, resolve=True)
 
 
 def ensemble_key(cfg: DictConfig, prepared: PreparedScene) -> dict:
