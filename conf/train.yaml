@@ -10,6 +10,7 @@ defaults:
   - ensemble: 30x2
   - data: default
   - optim: official
+  - loss: mse            # mse (official) | focal; sets optim.loss and model.output_activation together
   - trainer: cpu
   - logger: wandb
   - solver: prosac

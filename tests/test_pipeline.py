@@ -156,3 +156,16 @@ def test_localizer_api_and_figure(trained, tmp_path):
     assert result.success or result.reason  # a failure is reported, never raised
     out = loc.draw(image, frame.K, result, tmp_path / "fig6.png", frame.R, frame.t)
     assert Path(out).stat().st_size > 1000
+
+
+def test_peak_check_reads_a_member_checkpoint_alone(trained):
+    from pathlib import Path
+
+    from sldstar.evaluation.peak_check import check_checkpoint
+
+    cfg = trained[0]
+    (ckpt,) = list((Path(cfg.paths.models_dir) / cfg.scene.name).glob("*/member_0/best.ckpt"))
+    offsets, about = check_checkpoint(ckpt, split="train", max_images=3)
+    assert about["landmarks"] == 20 and about["split"] == "train"
+    assert len(offsets.distance_cells) > 0 and np.all(np.isfinite(offsets.distance_cells))
+    assert set(offsets.landmark_id) <= set(range(40)) and len(np.unique(offsets.frame)) <= 3

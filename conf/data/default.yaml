@@ -10,4 +10,5 @@ max_outside: 0.25
 photometric: true
 sigma: null          # heatmap Gaussian sigma in heatmap cells; null = 20 / output_stride (official)
 num_workers: 2
+channels_last: true # channels-last input and network while training: ~1.25x faster steps on the CPU, faster convs on GPUs
 val_max_images: 40   # cap the validation set (full images) to keep per-epoch validation cheap

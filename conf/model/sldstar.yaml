@@ -5,3 +5,4 @@ output_stride: 8
 branch_channels: 80
 dilations: [1, 2, 3, 4]
 normalize_input: none   # the official code feeds [0, 1] images without mean/std normalisation
+output_activation: none # none: the raw linear output is the heatmap (official); sigmoid: for loss=focal

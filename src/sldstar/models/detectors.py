@@ -98,6 +98,8 @@ class _Detector(nn.Module):
 class SLDStar(_Detector):
     """SLD* (spec 5): backbone features at 1/8 -> DilatedHead -> 1x1 conv -> L raw heatmaps, no upsampling.
 
+    ``output_activation="sigmoid"`` puts a sigmoid after the 1x1 conv (for ``optim.loss=focal``; not official).
+
     forward(images (B, 3, H, W) float in [0, 1]) -> heatmaps (B, L, ceil(H / 8), ceil(W / 8)), e.g. 44 x 80 for
     a 352 x 640 image. Attributes: ``num_landmarks``, ``output_stride`` (stride of the heatmaps, = the backbone's),
     ``backbone`` (FeatureBackbone), ``head`` (DilatedHead), ``output`` (HeatmapOutput).
@@ -116,6 +118,7 @@ class SLDStar(_Detector):
         stride_mode: str = "surgery",
         normalize_input: str = "none",
         pretrained_file: str | None = None,
+        output_activation: str = "none",
     ):
         super().__init__()
         self.num_landmarks = _positive_int(num_landmarks, "num_landmarks")
@@ -125,6 +128,7 @@ class SLDStar(_Detector):
                 num_landmarks=num_landmarks, backbone=backbone, output_stride=output_stride,
                 branch_channels=branch_channels, dilations=dilations, pretrained=bool(pretrained),
                 stride_mode=stride_mode, normalize_input=normalize_input, pretrained_file=pretrained_file,
+                output_activation=output_activation,
             )
         )  # fmt: skip
         self.backbone: FeatureBackbone = build_backbone(
@@ -133,7 +137,7 @@ class SLDStar(_Detector):
         )  # fmt: skip
         self.normalize = InputNormalization(normalize_input, self.backbone.pretrained_cfg)
         self.head = DilatedHead(self.backbone.out_channels, branch_channels, dilations)
-        self.output = HeatmapOutput(self.head.out_channels, self.num_landmarks)
+        self.output = HeatmapOutput(self.head.out_channels, self.num_landmarks, output_activation)
         self.output_stride = self.backbone.output_stride
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -52,21 +53,35 @@ class DilatedHead(nn.Module):
         return torch.cat([branch(features) for branch in self.branches], dim=1)
 
 
+#: Heatmap output activations: "none" (official: the raw linear output is the heatmap, trained with MSE) or
+#: "sigmoid" (heatmaps in (0, 1), for the focal loss; the bias starts at logit(SIGMOID_PRIOR) as in CenterNet/
+#: RetinaNet, so an untrained detector predicts "no landmark here" everywhere).
+OUTPUT_ACTIVATIONS = ("none", "sigmoid")
+SIGMOID_PRIOR = 0.01
+
+
 class HeatmapOutput(nn.Module):
-    """``Conv2d(in_ch -> num_landmarks, 1x1, bias)``; its raw linear output is the heatmap (no sigmoid/ReLU).
+    """``Conv2d(in_ch -> num_landmarks, 1x1, bias)``, optionally followed by a sigmoid (``activation``).
 
     forward(features (B, in_ch, h, w)) -> heatmaps (B, num_landmarks, h, w). ``in_ch * L + L`` parameters.
+    With ``activation="none"`` (official) the raw linear output is the heatmap.
     """
 
-    def __init__(self, in_ch: int, num_landmarks: int):
+    def __init__(self, in_ch: int, num_landmarks: int, activation: str = "none"):
         super().__init__()
+        if activation not in OUTPUT_ACTIVATIONS:
+            raise ModelConfigError(f"output_activation must be one of {OUTPUT_ACTIVATIONS}, got {activation!r}")
         self.conv = nn.Conv2d(
             _positive_int(in_ch, "in_ch"), _positive_int(num_landmarks, "num_landmarks"), kernel_size=1, bias=True
         )
         self.num_landmarks = num_landmarks
+        self.activation = activation
+        if activation == "sigmoid":
+            nn.init.constant_(self.conv.bias, math.log(SIGMOID_PRIOR / (1 - SIGMOID_PRIOR)))
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return self.conv(features)
+        out = self.conv(features)
+        return torch.sigmoid(out) if self.activation == "sigmoid" else out
 
 
 class UpsamplingHead(nn.Module):

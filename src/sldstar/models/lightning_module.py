@@ -31,7 +31,8 @@ class LandmarkDetectorModule(L.LightningModule):
         landmark_ids: (L,) global landmark ids, in channel order.
         landmarks_xyz: (L, 3) world coordinates of those landmarks in metres.
         image_size: (width, height) of the network input in pixels (e.g. 640 x 352).
-        optim: lr, betas, eps, weight_decay, lr_step_epochs, lr_gamma, min_lr, loss_reduction ('sum' | 'mean'),
+        optim: loss ('mse' | 'focal'), lr, betas, eps, weight_decay, lr_step_epochs, lr_gamma, min_lr,
+            loss_reduction ('sum' | 'mean', for mse),
             grad_spike_threshold (skip a step whose largest |gradient| exceeds it, after the first epoch).
         detection: threshold (on the raw peak v), window (cells), method ('window' | 'global_centroid').
         scene: free-form description of the scene it was trained on (name, landmark file), for provenance.
@@ -46,6 +47,11 @@ class LandmarkDetectorModule(L.LightningModule):
             raise ValueError(f"{len(landmark_ids)} landmark ids but {len(landmarks_xyz)} landmark coordinates")
         optim = {**DEFAULT_OPTIM, **(optim or {})}
         detection = {**DEFAULT_DETECTION, **(detection or {})}
+        if optim["loss"] not in LOSSES:
+            raise ValueError(f"optim.loss must be one of {LOSSES}, got {optim['loss']!r}")
+        if optim["loss"] == "focal" and model.get("output_activation", "none") != "sigmoid":
+            raise ValueError("optim.loss=focal needs heatmaps in (0, 1): set model.output_activation=sigmoid "
+                             "(or use the loss=focal config group, which sets both)")
         # Pretrained weights are only an initialisation: a checkpoint carries the trained weights, so restoring it
         # must not try to fetch them again (offline machines).
         saved_model = {**dict(model), "pretrained": False,
@@ -75,8 +81,24 @@ class LandmarkDetectorModule(L.LightningModule):
 
     # --- training ----------------------------------------------------------------------------
     def heatmap_loss(self, pred_PLhw, target_PLhw, mask_PL) -> torch.Tensor:
-        """Squared error over all pixels of the unmasked maps; summed (official) or averaged over them."""
-        sq = (pred_PLhw.float() - target_PLhw.float()).square() * mask_PL[..., None, None].float()
+        """The configured loss (``optim.loss``) over the unmasked maps of a batch of P patches.
+
+        ``mse`` (official): squared error over all cells, summed (``loss_reduction: sum``) or averaged.
+        ``focal``: CenterNet's penalty-reduced focal loss on heatmaps in (0, 1) (a sigmoid output): positives are
+        the target peak cells (value exactly 1), negatives every other cell, down-weighted by (1 - target)^4 near
+        a peak; normalised by the number of positives. Not official; it trains from scratch much faster because
+        the few positive cells are not drowned by the thousands of empty maps (see README, "Training on a CPU").
+        """
+        mask = mask_PL[..., None, None].float()
+        pred, target = pred_PLhw.float(), target_PLhw.float()
+        if self.hparams.optim["loss"] == "focal":
+            p = pred.clamp(FOCAL_EPS, 1.0 - FOCAL_EPS)
+            positive = (target >= 1.0).float() * mask
+            negative = (1.0 - positive) * mask
+            pos_term = (1.0 - p).square() * p.log() * positive
+            neg_term = (1.0 - target).pow(4) * p.square() * (1.0 - p).log() * negative
+            return -(pos_term.sum() + neg_term.sum()) / positive.sum().clamp(min=1.0)
+        sq = (pred - target).square() * mask
         if self.hparams.optim["loss_reduction"] == "sum":
             return sq.sum()
         denom = mask_PL.float().sum() * pred_PLhw.shape[-1] * pred_PLhw.shape[-2]
@@ -145,7 +167,9 @@ class LandmarkDetectorModule(L.LightningModule):
         }, prog_bar=True)
 
 
-DEFAULT_OPTIM = {"lr": 1e-3, "betas": [0.9, 0.999], "eps": 1e-4, "weight_decay": 0.01, "lr_step_epochs": 40,
+LOSSES = ("mse", "focal")
+FOCAL_EPS = 1e-4  # probabilities are clamped to [eps, 1 - eps] before the logs (as CenterNet)
+DEFAULT_OPTIM = {"loss": "mse", "lr": 1e-3, "betas": [0.9, 0.999], "eps": 1e-4, "weight_decay": 0.01, "lr_step_epochs": 40,
                  "lr_gamma": 0.5, "min_lr": 5e-5, "loss_reduction": "sum", "grad_spike_threshold": 1e4}
 DEFAULT_DETECTION = {"threshold": 0.3, "window": 17, "method": "window"}
 

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import lightning as L
 import numpy as np
+import torch
 from omegaconf import DictConfig, OmegaConf
 
 from sldstar.io_utils import atomic_write_text, config_hash
@@ -41,7 +42,8 @@ def ensemble_key(cfg: DictConfig, prepared: PreparedScene) -> dict:
                            "file": prepared.visibility_paths.get(cfg.visibility.source, Path("")).name},
             "backbone": _plain(cfg.backbone), "model": _plain(cfg.model), "partition": _plain(cfg.partition),
             "ensemble": [cfg.ensemble.landmarks_per_member, cfg.ensemble.num_members],
-            "data": {k: v for k, v in _plain(cfg.data).items() if k != "num_workers"},  # workers change no weights
+            # neither the number of workers nor the memory layout changes the weights
+            "data": {k: v for k, v in _plain(cfg.data).items() if k not in ("num_workers", "channels_last")},
             "optim": _plain(cfg.optim), "trainer": trainer, "seed": cfg.seed}
 
 
@@ -115,6 +117,8 @@ def train_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarra
                    "method": cfg.solver.detection_method},
         scene={"name": prepared.scene.name, "root": str(prepared.scene.root),
                "landmarks": prepared.landmarks_path.name, "visibility": cfg.visibility.source, "member": member})
+    if datamodule.channels_last:  # the batches arrive channels-last (build_batch); the weights must match
+        module = module.to(memory_format=torch.channels_last)
     checkpoint = ModelCheckpoint(dirpath=member_dir, filename="best", monitor="val/median_angular_error_deg",
                                  mode="min", save_last=True, save_top_k=1, auto_insert_metric_name=False)
     group = out_dir.name

@@ -1,0 +1,72 @@
+"""LandmarkDetectorModule: the heatmap losses (official summed MSE, focal) and the optimiser recipe."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from sldstar.data.heatmaps import gaussian_heatmaps
+from sldstar.models.heads import SIGMOID_PRIOR, HeatmapOutput
+from sldstar.models.lightning_module import LandmarkDetectorModule
+
+MODEL = {"architecture": "sldstar", "backbone": "tf_efficientnet_lite0", "branch_channels": 8}
+
+
+def _module(loss="mse", activation="none", **optim):
+    return LandmarkDetectorModule(model={**MODEL, "output_activation": activation}, landmark_ids=[3, 4],
+                                  landmarks_xyz=np.zeros((2, 3)), image_size=(64, 64), optim={"loss": loss, **optim})
+
+
+def _targets():
+    """Two patches x 2 maps of 8 x 8 cells: one peak per patch, the second patch's map 1 masked."""
+    uv = torch.tensor([[[20.0, 28.0], [-100.0, -100.0]], [[40.0, 12.0], [30.0, 30.0]]])
+    value = torch.tensor([[1.0, 0.0], [1.0, 0.5]])
+    mask = torch.tensor([[True, True], [True, False]])
+    return gaussian_heatmaps(uv, value, 64, 64, output_stride=8), mask
+
+
+def test_official_mse_is_the_sum_over_unmasked_maps():
+    target, mask = _targets()
+    pred = torch.full_like(target, 0.2)
+    expected = sum(float(((0.2 - target[p, m]) ** 2).sum()) for p in range(2) for m in range(2) if mask[p, m])
+    assert _module().heatmap_loss(pred, target, mask).item() == pytest.approx(expected, rel=1e-5)
+    mean = _module(loss_reduction="mean").heatmap_loss(pred, target, mask).item()
+    assert mean == pytest.approx(expected / (3 * 64), rel=1e-5)
+
+
+def test_focal_loss_rewards_peaks_at_the_targets_and_ignores_masked_maps():
+    target, mask = _targets()
+    focal = _module("focal", "sigmoid")
+    near_perfect = target.clamp(0.0, 0.999)
+    empty = torch.full_like(target, SIGMOID_PRIOR)
+    shifted = torch.roll(near_perfect, shifts=3, dims=-1)
+    losses = [focal.heatmap_loss(p, target, mask).item() for p in (near_perfect, empty, shifted)]
+    assert losses[0] < 0.2 and losses[1] > 4.0 and losses[2] > 1.0  # a peak 3 cells off is not a hit
+    # whatever the masked map (patch 1, landmark 1) predicts, the loss is the same
+    other = near_perfect.clone()
+    other[1, 1] = 0.9
+    assert focal.heatmap_loss(other, target, mask).item() == pytest.approx(losses[0])
+
+
+def test_focal_loss_needs_the_sigmoid_output_and_unknown_losses_fail():
+    with pytest.raises(ValueError, match="output_activation=sigmoid"):
+        _module("focal", "none")
+    with pytest.raises(ValueError, match="optim.loss must be one of"):
+        _module("l1")
+
+
+def test_sigmoid_output_starts_at_the_prior():
+    head = HeatmapOutput(16, 5, activation="sigmoid")
+    out = head(torch.randn(2, 16, 4, 4) * 0.01)
+    assert out.shape == (2, 5, 4, 4) and torch.all((out > 0) & (out < 1))
+    assert out.mean().item() == pytest.approx(SIGMOID_PRIOR, rel=0.1)
+
+
+def test_official_optimiser_settings():
+    opt = _module().configure_optimizers()
+    group = opt["optimizer"].param_groups[0]
+    assert isinstance(opt["optimizer"], torch.optim.AdamW)
+    assert (group["lr"], group["eps"], group["weight_decay"]) == (1e-3, 1e-4, 0.01)
+    sched = opt["lr_scheduler"]["scheduler"]
+    assert [sched.lr_lambdas[0](e) for e in (0, 39, 40, 80, 400)] == [1.0, 1.0, 0.5, 0.25, 0.05]
