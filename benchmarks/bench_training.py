@@ -6,8 +6,8 @@ DataLoader, forward, ``heatmap_loss`` (official summed squared error), backward,
 ``configure_optimizers`` builds it (conf/optim/official.yaml).
 
 Fast:      cached uint8 images -> PatchDataset (windows, in the DataLoader) -> collate_patch_items ->
-           PatchSampler.build_batch on the training device (what LandmarkDataModule does), optionally
-           channels_last (input and network).
+           PatchSampler.build_batch on the training device (what LandmarkDataModule does), channels_last
+           input and network (data.channels_last, the default; --no-channels-last turns it off).
 Reference: ReferencePatchDataset (decodes the JPEG of every patch, warps and labels patch by patch, as the
            official Indoor6Patches) -> collate_reference_items -> the same network (a copy of the same
            initial weights, its own optimiser).
@@ -133,7 +133,8 @@ def main(argv=None) -> None:
     parser.add_argument("--landmarks", type=int, default=125, help="landmarks (heatmap channels) of the detector")
     parser.add_argument("--backbone", default="tf_efficientnet_lite0", help="conf/backbone/<name>.yaml")
     parser.add_argument("--stride-mode", default="surgery", choices=STRIDE_MODES)
-    parser.add_argument("--channels-last", action="store_true", help="fast path: channels_last input and network")
+    parser.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=True,
+                        help="fast path: channels_last input and network, as training does (data.channels_last)")
     parser.add_argument("--num-workers", type=int, default=0, help="DataLoader workers of both pipelines")
     parser.add_argument("--steps", type=int, default=10, help="timed steps per pipeline")
     parser.add_argument("--warmup", type=int, default=2, help="untimed steps first (workers start, kernels warm)")

@@ -70,3 +70,20 @@ def test_official_optimiser_settings():
     assert (group["lr"], group["eps"], group["weight_decay"]) == (1e-3, 1e-4, 0.01)
     sched = opt["lr_scheduler"]["scheduler"]
     assert [sched.lr_lambdas[0](e) for e in (0, 39, 40, 80, 400)] == [1.0, 1.0, 0.5, 0.25, 0.05]
+
+
+@pytest.mark.parametrize("architecture", ["sldstar", "sld"])
+def test_focal_loss_group_gives_a_sigmoid_detector_for_either_architecture(architecture):
+    from conftest import compose_config
+
+    from sldstar.models import build_detector
+    from sldstar.pipelines.train import model_kwargs
+
+    cfg = compose_config("train", ["loss=focal", f"architecture={architecture}", "model.branch_channels=8"])
+    assert cfg.optim.loss == "focal" and cfg.model.output_activation == "sigmoid"
+    net = build_detector(num_landmarks=3, **model_kwargs(cfg)).eval()
+    with torch.no_grad():
+        heat = net(torch.rand(1, 3, 64, 64))
+    assert torch.all((heat > 0) & (heat < 1)) and heat.mean().item() < 0.1  # starts near the 1 % prior
+    official = compose_config("train", ["loss=mse", f"architecture={architecture}"])
+    assert official.optim.loss == "mse" and official.model.output_activation == "none"

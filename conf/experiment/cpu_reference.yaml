@@ -1,20 +1,12 @@
 # @package _global_
-# The configuration whose accuracy we track on CPU: 640x352 input, 300 landmarks over 2 networks, about an hour
-# on 2 cores. Sized for the CPU: smaller patches and batches than the official recipe, and the stride surgery
-# variant that keeps the stride-16 stage cheap (same parameters, 35 % fewer multiply-adds).
+# The configuration whose accuracy we track on CPU: the quickstart's setup (640x352, 300 landmarks as 150 x 2,
+# 64 px patches, the cheaper stride surgery, the focal loss) trained for 30 epochs, about an hour on 2 cores.
+# With the official summed MSE a detector trained from scratch here still predicts all-zero heatmaps after 660
+# steps; with the focal loss it detects landmarks after 60 (README, "Training on a CPU").
 defaults:
-  - override /scene: synthetic
-  - override /ensemble: 150x2
-  - override /trainer: cpu
-scene:
-  image_downsample: 1        # 640x360 -> 640x352
-backbone:
-  stride_mode: surgery_late
+  - quickstart
+optim:
+  lr_step_epochs: 12         # halve the learning rate twice within the CPU budget (official: every 40 of 200)
 trainer:
-  max_epochs: 40
-  max_time: "00:00:28:00"    # per member
-data:
-  patch_size: 64
-  batch_size: 4
-  num_workers: 1
-  val_max_images: 16
+  max_epochs: 30
+  max_time: "00:00:32:00"    # per member; a guard, 30 epochs take about 24 min here

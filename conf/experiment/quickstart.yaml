@@ -1,16 +1,22 @@
 # @package _global_
-# The default of `python src/train.py`: the synthetic scene, a small ensemble at reduced resolution, a few epochs.
-# Proves that every stage runs (generation, preparation, training, evaluation) in about 20 minutes on 2 CPU cores.
+# The default of `python src/train.py`: the synthetic scene, two networks of 150 landmarks at 640x352, 8 epochs.
+# Proves that every stage runs (generation, preparation, training, evaluation) in under 20 minutes on 2 CPU cores;
+# `experiment=cpu_reference` is the same setup trained for 30 epochs. Per training step the cost does not depend
+# on the image size (the network sees 64 px patches), so the quickstart keeps the full resolution that
+# localization needs and saves time on epochs instead.
 defaults:
   - override /scene: synthetic
-  - override /ensemble: 30x2
+  - override /ensemble: 150x2
   - override /trainer: cpu
+  - override /loss: focal     # trains from scratch far faster than the official MSE (README, "Training on a CPU")
 scene:
-  image_downsample: 2        # 640x360 -> 320x160
+  image_downsample: 1        # 640x360 -> 640x352
+backbone:
+  stride_mode: surgery_late  # same parameters as the official surgery, 35 % fewer multiply-adds
 trainer:
-  max_epochs: 3
+  max_epochs: 8
 data:
   patch_size: 64
   batch_size: 4
   num_workers: 1
-  val_max_images: 20
+  val_max_images: 16

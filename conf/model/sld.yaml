@@ -6,3 +6,4 @@ branch_channels: 128
 feature_channels: 512
 dilations: [1, 2, 3, 4]
 normalize_input: none
+output_activation: none # none (official) | sigmoid (for loss=focal)

@@ -15,6 +15,7 @@ pixel (i, j) is the input pixel (s * j, s * i) as the official code maps it (spe
 from __future__ import annotations
 
 import inspect
+import math
 import os
 import re
 from collections.abc import Mapping, Sequence
@@ -23,7 +24,15 @@ import torch
 from torch import nn
 
 from sldstar.models.backbones import FeatureBackbone, ModelConfigError, build_backbone
-from sldstar.models.heads import DilatedHead, HeatmapOutput, UpsamplingHead, _positive_int, as_dilations
+from sldstar.models.heads import (
+    OUTPUT_ACTIVATIONS,
+    SIGMOID_PRIOR,
+    DilatedHead,
+    HeatmapOutput,
+    UpsamplingHead,
+    _positive_int,
+    as_dilations,
+)
 
 NORMALIZE_MODES = ("none", "imagenet", "backbone")
 
@@ -177,17 +186,21 @@ class SLD(_Detector):
         stride_mode: str = "surgery",
         normalize_input: str = "none",
         pretrained_file: str | None = None,
+        output_activation: str = "none",
     ):
         super().__init__()
         self.num_landmarks = _positive_int(num_landmarks, "num_landmarks")
         feature_channels = _positive_int(feature_channels, "feature_channels")
         dilations = as_dilations(dilations)
+        if output_activation not in OUTPUT_ACTIVATIONS:
+            raise ModelConfigError(f"output_activation must be one of {OUTPUT_ACTIVATIONS}, got {output_activation!r}")
         self._remember_config(
             dict(
                 num_landmarks=num_landmarks, backbone=backbone, output_stride=output_stride,
                 feature_channels=feature_channels, branch_channels=branch_channels, dilations=dilations,
                 upsample=bool(upsample), upsample_channels=upsample_channels, pretrained=bool(pretrained),
                 stride_mode=stride_mode, normalize_input=normalize_input, pretrained_file=pretrained_file,
+                output_activation=output_activation,
             )
         )  # fmt: skip
         self.backbone: FeatureBackbone = build_backbone(
@@ -212,15 +225,26 @@ class SLD(_Detector):
         if upsample and self.feature_stride % 2:
             raise ModelConfigError(f"SLD upsampling needs an even feature stride, got {self.feature_stride}")
         self.output_stride = self.feature_stride // 2 if upsample else self.feature_stride
+        # With a sigmoid output each returned map gets a per-landmark bias starting at the prior (the official
+        # upsampling conv has no bias of its own); the upsampler still reads the raw low-resolution maps.
+        self.output_activation = output_activation
+        if output_activation == "sigmoid":
+            prior = math.log(SIGMOID_PRIOR / (1 - SIGMOID_PRIOR))
+            self.output_bias = nn.Parameter(torch.full((self.num_landmarks, 1, 1), prior))
+
+    def _activate(self, heatmaps: torch.Tensor) -> torch.Tensor:
+        if self.output_activation == "sigmoid":
+            return torch.sigmoid(heatmaps + self.output_bias)
+        return heatmaps
 
     def forward_multiscale(self, images: torch.Tensor) -> dict[int, torch.Tensor]:
         """{stride: heatmaps}: the low-res maps at ``feature_stride`` and, with upsampling, the final ones."""
         _check_images(images)
         features = self.head(self.adapter(self.backbone(self.normalize(images))))
         low_res = self.low_res_output(features)
-        out = {self.feature_stride: low_res}
+        out = {self.feature_stride: self._activate(low_res)}
         if self.upsampling is not None:
-            out[self.output_stride] = self.upsampling(features, low_res)
+            out[self.output_stride] = self._activate(self.upsampling(features, low_res))
         return out
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
