@@ -97,7 +97,8 @@ def test_resolve_with_other_exponent_uses_cached_predictions(trained, tmp_path):
 
     cfg = trained[0]
     (ens,) = [p for p in (Path(cfg.paths.models_dir) / cfg.scene.name).iterdir() if (p / "ensemble.json").exists()]
-    solver = dict(compose_config("localize", ["run_dir=x"]).solver)
+    solver = dict(cfg.solver)  # the training run's detection settings, only the exponent changes
+    assert solver["weight_exponent"] != 1.0
     solver["weight_exponent"] = 1.0
     m = evaluate_ensemble(ens, solver_cfg=solver, out_dir=tmp_path, progress=False)
     assert m["predictions_cached"] is True

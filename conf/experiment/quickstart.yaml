@@ -15,9 +15,11 @@ backbone:
   stride_mode: surgery_late  # same parameters as the official surgery, 35 % fewer multiply-adds
 trainer:
   max_epochs: 8
-solver:                      # chosen on the val session for these CPU-trained detectors (README); the solver
-  ransac_threshold_px: 12    # group's 4 px / 2 px suit detectors with pixel-accurate peaks. For comparison, the
-  refine_scale_px: 6         # official code's 1 - cos <= 1e-3 is about 2.6 deg, some 20 px at 640 x 352.
+# Chosen on the val session for these CPU-trained focal detectors (README, "Training on a CPU"): val recall at
+# 5 cm / 5 deg 67.5 % against 2.5 % with the solver group's paper values (17-cell window, 4 px RANSAC threshold).
+solver:
+  window: 5
+  ransac_threshold_px: 8
 data:
   patch_size: 64
   batch_size: 4
