@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from bench_training_input import find_synthetic_scene, scene_landmarks, write_random_scene
+from bench_training_input import benchmark_scene, scene_landmarks
 from omegaconf import OmegaConf
 from torch.utils.data import DataLoader
 
@@ -150,13 +150,8 @@ def main(argv=None) -> None:
     device = torch.device(args.device)
 
     with tempfile.TemporaryDirectory() as tmp:
-        scene = find_synthetic_scene(args.scene_root)
-        size = tuple(int(v) for v in args.size.lower().split("x"))
-        scene_label = (f"{scene.scene_dir}" if scene else
-                       f"generated: {args.images} random-texture {size[0]}x{size[1]} JPEGs")
-        cache_dir = args.cache_dir or (REPO / "data" / "cache" if scene else Path(tmp) / "cache")
-        if scene is None:
-            scene = write_random_scene(Path(tmp), args.images, size, seed=args.seed)
+        scene, scene_label, found = benchmark_scene(args.scene_root, Path(tmp), args.images, args.size, args.seed)
+        cache_dir = args.cache_dir or (REPO / "data" / "cache" if found else Path(tmp) / "cache")
         downsample = args.downsample or (2 if scene.frames[0].width >= 1280 else 1)
         xyz, vis, landmark_label = scene_landmarks(scene, args.landmarks, downsample, seed=args.seed)
         cache = load_or_build_image_cache(scene, downsample, cache_dir, progress=False)

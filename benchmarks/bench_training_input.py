@@ -47,6 +47,19 @@ def find_synthetic_scene(root: Path) -> Indoor6Scene | None:
     return None
 
 
+def benchmark_scene(scene_root: Path, tmp: Path, num_images: int, size_wxh: str, seed: int = 0):
+    """The synthetic scene under ``scene_root`` if there is one, else random-texture JPEGs written under ``tmp``.
+
+    Returns (scene, label for the table, whether it was found).
+    """
+    scene = find_synthetic_scene(scene_root)
+    if scene is not None:
+        return scene, f"{scene.scene_dir}", True
+    size = tuple(int(v) for v in size_wxh.lower().split("x"))
+    scene = write_random_scene(tmp, num_images, size, seed=seed)
+    return scene, f"generated: {num_images} random-texture {size[0]}x{size[1]} JPEGs", False
+
+
 def write_random_scene(root: Path, num_images: int, size=(1280, 720), seed: int = 0) -> Indoor6Scene:
     """Random-texture JPEGs of ``size`` with cameras around a room centre; 3/4 train, the rest val/test."""
     rng = np.random.default_rng(seed)
@@ -129,12 +142,7 @@ def main(argv=None) -> None:
     device = torch.device(args.device)
 
     with tempfile.TemporaryDirectory() as tmp:
-        scene = find_synthetic_scene(args.scene_root)
-        size = tuple(int(v) for v in args.size.lower().split("x"))
-        scene_label = (f"{scene.scene_dir}" if scene else
-                       f"generated: {args.images} random-texture {size[0]}x{size[1]} JPEGs")
-        if scene is None:
-            scene = write_random_scene(Path(tmp), args.images, size)
+        scene, scene_label, _ = benchmark_scene(args.scene_root, Path(tmp), args.images, args.size)
         frame = scene.frames[0]
         downsample = 2 if frame.width >= 1280 else 1  # Indoor-6 1280x720 -> 640x352; synthetic 640x360 -> 640x352
         xyz, vis, landmark_label = scene_landmarks(scene, args.landmarks, downsample)
