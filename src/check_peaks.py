@@ -8,7 +8,8 @@ import json
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("checkpoint", help="a member checkpoint, e.g. data/models/<scene>/<ensemble>/member_0/best.ckpt")
+    parser.add_argument("checkpoint",
+                        help="a member checkpoint, e.g. data/models/<scene>/<ensemble>/member_0/best.ckpt")
     parser.add_argument("--split", default="train", choices=["train", "val", "test"])
     parser.add_argument("--images", type=int, default=40, help="evenly spaced images of the split (0: all)")
     parser.add_argument("--max-cells", type=float, default=2.0)

@@ -3,9 +3,9 @@
 import itertools
 
 import pytest
+from conftest import CONF
 from hydra import compose, initialize_config_dir
 
-from conftest import CONF
 from sldstar.pipelines.report import _sweep_values
 
 EXPECTED = {

@@ -27,7 +27,8 @@ class FixedHeatmaps(torch.nn.Module):
 
 
 def _batch(uv_cells, visibility):
-    return [{"image": torch.zeros(1, 3, 96, 128), "landmark_uv": torch.as_tensor(uv_cells, dtype=torch.float32)[None] * 8,
+    uv_pixels = torch.as_tensor(uv_cells, dtype=torch.float32)[None] * 8
+    return [{"image": torch.zeros(1, 3, 96, 128), "landmark_uv": uv_pixels,
              "visibility": torch.tensor([visibility], dtype=torch.float32), "frame": torch.tensor([7])}]
 
 

@@ -4,7 +4,6 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import compose_config
 
 
@@ -28,8 +27,9 @@ def test_prepare_outputs_and_second_run_does_no_work(tiny_prepared, tiny_overrid
 
 
 def test_selection_config_change_gives_new_landmark_file(tiny_prepared, tiny_overrides):
-    from sldstar.pipelines.prepare import landmark_stage
     from omegaconf import OmegaConf
+
+    from sldstar.pipelines.prepare import landmark_stage
 
     cfg = compose_config("prepare", [*tiny_overrides[:2], "scene.selection.initial_radius=0.4"])
     tag, path, _, _ = landmark_stage(tiny_prepared.scene, OmegaConf.to_container(cfg.scene, resolve=True))
@@ -75,8 +75,9 @@ def test_train_writes_ensemble_and_metrics(trained):
 
 
 def test_checkpoint_loads_alone_and_predicts(trained):
-    import torch
     from pathlib import Path
+
+    import torch
 
     from sldstar.models.lightning_module import LandmarkDetectorModule
 

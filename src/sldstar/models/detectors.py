@@ -15,7 +15,6 @@ pixel (i, j) is the input pixel (s * j, s * i) as the official code maps it (spe
 from __future__ import annotations
 
 import inspect
-import math
 import os
 import re
 from collections.abc import Mapping, Sequence
@@ -25,13 +24,13 @@ from torch import nn
 
 from sldstar.models.backbones import FeatureBackbone, ModelConfigError, build_backbone
 from sldstar.models.heads import (
-    OUTPUT_ACTIVATIONS,
-    SIGMOID_PRIOR,
+    SIGMOID_PRIOR_LOGIT,
     DilatedHead,
     HeatmapOutput,
     UpsamplingHead,
     _positive_int,
     as_dilations,
+    check_output_activation,
 )
 
 NORMALIZE_MODES = ("none", "imagenet", "backbone")
@@ -192,8 +191,7 @@ class SLD(_Detector):
         self.num_landmarks = _positive_int(num_landmarks, "num_landmarks")
         feature_channels = _positive_int(feature_channels, "feature_channels")
         dilations = as_dilations(dilations)
-        if output_activation not in OUTPUT_ACTIVATIONS:
-            raise ModelConfigError(f"output_activation must be one of {OUTPUT_ACTIVATIONS}, got {output_activation!r}")
+        check_output_activation(output_activation)
         self._remember_config(
             dict(
                 num_landmarks=num_landmarks, backbone=backbone, output_stride=output_stride,
@@ -229,8 +227,7 @@ class SLD(_Detector):
         # upsampling conv has no bias of its own); the upsampler still reads the raw low-resolution maps.
         self.output_activation = output_activation
         if output_activation == "sigmoid":
-            prior = math.log(SIGMOID_PRIOR / (1 - SIGMOID_PRIOR))
-            self.output_bias = nn.Parameter(torch.full((self.num_landmarks, 1, 1), prior))
+            self.output_bias = nn.Parameter(torch.full((self.num_landmarks, 1, 1), SIGMOID_PRIOR_LOGIT))
 
     def _activate(self, heatmaps: torch.Tensor) -> torch.Tensor:
         if self.output_activation == "sigmoid":

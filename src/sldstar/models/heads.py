@@ -58,6 +58,13 @@ class DilatedHead(nn.Module):
 #: RetinaNet, so an untrained detector predicts "no landmark here" everywhere).
 OUTPUT_ACTIVATIONS = ("none", "sigmoid")
 SIGMOID_PRIOR = 0.01
+SIGMOID_PRIOR_LOGIT = math.log(SIGMOID_PRIOR / (1 - SIGMOID_PRIOR))
+
+
+def check_output_activation(activation: str) -> str:
+    if activation not in OUTPUT_ACTIVATIONS:
+        raise ModelConfigError(f"output_activation must be one of {OUTPUT_ACTIVATIONS}, got {activation!r}")
+    return activation
 
 
 class HeatmapOutput(nn.Module):
@@ -69,15 +76,14 @@ class HeatmapOutput(nn.Module):
 
     def __init__(self, in_ch: int, num_landmarks: int, activation: str = "none"):
         super().__init__()
-        if activation not in OUTPUT_ACTIVATIONS:
-            raise ModelConfigError(f"output_activation must be one of {OUTPUT_ACTIVATIONS}, got {activation!r}")
+        check_output_activation(activation)
         self.conv = nn.Conv2d(
             _positive_int(in_ch, "in_ch"), _positive_int(num_landmarks, "num_landmarks"), kernel_size=1, bias=True
         )
         self.num_landmarks = num_landmarks
         self.activation = activation
         if activation == "sigmoid":
-            nn.init.constant_(self.conv.bias, math.log(SIGMOID_PRIOR / (1 - SIGMOID_PRIOR)))
+            nn.init.constant_(self.conv.bias, SIGMOID_PRIOR_LOGIT)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         out = self.conv(features)

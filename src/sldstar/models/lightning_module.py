@@ -169,8 +169,9 @@ class LandmarkDetectorModule(L.LightningModule):
 
 LOSSES = ("mse", "focal")
 FOCAL_EPS = 1e-4  # probabilities are clamped to [eps, 1 - eps] before the logs (as CenterNet)
-DEFAULT_OPTIM = {"loss": "mse", "lr": 1e-3, "betas": [0.9, 0.999], "eps": 1e-4, "weight_decay": 0.01, "lr_step_epochs": 40,
-                 "lr_gamma": 0.5, "min_lr": 5e-5, "loss_reduction": "sum", "grad_spike_threshold": 1e4}
+DEFAULT_OPTIM = {"loss": "mse", "lr": 1e-3, "betas": [0.9, 0.999], "eps": 1e-4, "weight_decay": 0.01,
+                 "lr_step_epochs": 40, "lr_gamma": 0.5, "min_lr": 5e-5, "loss_reduction": "sum",
+                 "grad_spike_threshold": 1e4}
 DEFAULT_DETECTION = {"threshold": 0.3, "window": 17, "method": "window"}
 
 __all__ = ["LandmarkDetectorModule"]

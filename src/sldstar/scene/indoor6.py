@@ -287,6 +287,11 @@ class Frame:
         return self.intrinsics.height
 
 
+def mono_depth_name(image_name: str) -> str:
+    """``image-XXXXXX.color.jpg`` -> ``image-XXXXXX.color.npy``: the file name of an image's monocular depth."""
+    return image_name.replace(".jpg", ".npy")
+
+
 class Indoor6Scene:
     """An Indoor-6 scene folder ``<root>/<name>`` (and its COLMAP model under ``<root>/indoor6-colmap``)."""
 
@@ -336,7 +341,7 @@ class Indoor6Scene:
 
     def mono_depth_path(self, image_name: str) -> Path:
         """Monocular depth of unknown affine scale (a depth network's output): depth/image-XXXXXX.color.npy."""
-        return self.depth_dir / image_name.replace(".jpg", ".npy")
+        return self.depth_dir / mono_depth_name(image_name)
 
     def image_path(self, image_name: str) -> Path:
         return self.images_dir / image_name

@@ -40,6 +40,7 @@ from sldstar.scene.colmap import oracle_model, reconstruct_with_known_poses, wri
 from sldstar.scene.indoor6 import (
     Indoor6Scene,
     Intrinsics,
+    mono_depth_name,
     write_depth,
     write_intrinsics,
     write_pose,
@@ -87,14 +88,9 @@ def ground_truth_mesh_path(root: str | os.PathLike, scene: str) -> Path:
     return ground_truth_dir(root, scene) / "mesh.ply"
 
 
-def monocular_depth_name(image_name: str) -> str:
-    """``image-XXXXXX.color.jpg`` -> ``image-XXXXXX.color.npy``, the file name of its monocular depth map."""
-    return image_name.replace(".jpg", ".npy")
-
-
 def monocular_depth_path(scene: Indoor6Scene, image_name: str) -> Path:
     """``<scene>/depth/image-XXXXXX.color.npy``: the simulated (unaligned) monocular depth of an image."""
-    return scene.depth_dir / monocular_depth_name(image_name)
+    return scene.mono_depth_path(image_name)
 
 
 def scene_config_hash(cfg: SyntheticSceneConfig) -> str:
@@ -307,7 +303,7 @@ def _generate_into(cfg: SyntheticSceneConfig, tmp_root: Path, name: str, progres
         write_intrinsics(f"{stem}intrinsics.txt",
                          Intrinsics(cfg.width, cfg.height, K[0, 0], K[0, 2], K[1, 2], 0.0, f.colmap_name))
         mono, a, b = simulate_monocular_depth(depth, cfg, _rng(cfg, _STREAM_DEPTH, k))
-        write_depth(depth_dir / monocular_depth_name(f.image_name), mono)
+        write_depth(depth_dir / mono_depth_name(f.image_name), mono)
         return a, b
 
     with timer("render"):
