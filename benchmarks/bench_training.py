@@ -7,7 +7,9 @@ DataLoader, forward, ``heatmap_loss`` (official summed squared error), backward,
 
 Fast:      cached uint8 images -> PatchDataset (windows, in the DataLoader) -> collate_patch_items ->
            PatchSampler.build_batch on the training device (what LandmarkDataModule does), channels_last
-           input and network (data.channels_last, the default; --no-channels-last turns it off).
+           input and network (data.channels_last, the default; --no-channels-last turns it off); in float32,
+           and again with bfloat16 autocast (trainer.precision=bf16-mixed, what ``auto`` picks) where the
+           device runs bf16 natively (sldstar.models.precision.bf16_supported; --no-bf16 skips that row).
 Reference: ReferencePatchDataset (decodes the JPEG of every patch, warps and labels patch by patch, as the
            official Indoor6Patches) -> collate_reference_items -> the same network (a copy of the same
            initial weights, its own optimiser).
@@ -46,6 +48,7 @@ from sldstar.data import EpochShuffleSampler, PatchSampler, collate_patch_items,
 from sldstar.data.reference import ReferencePatchDataset, collate_reference_items
 from sldstar.models import STRIDE_MODES, count_parameters
 from sldstar.models.lightning_module import LandmarkDetectorModule
+from sldstar.models.precision import bf16_supported
 from sldstar.pipelines.train import model_kwargs
 
 REPO = Path(__file__).resolve().parents[1]
@@ -87,9 +90,10 @@ def sync(device: torch.device) -> None:
 
 
 def time_training(batches, to_training_batch, module: LandmarkDetectorModule, device: torch.device,
-                  warmup: int, steps: int) -> tuple[list[float], list[float], float]:
+                  warmup: int, steps: int, bf16: bool = False) -> tuple[list[float], list[float], float]:
     """Seconds per full step and seconds waiting for the input, of the ``steps`` steps after ``warmup``;
-    and the last loss (a finite number shows the step did real work)."""
+    and the last loss (a finite number shows the step did real work). ``bf16``: forward and loss under
+    bfloat16 autocast, as Lightning's ``bf16-mixed`` runs them."""
     optimizer = module.configure_optimizers()["optimizer"]
     module.train()
     step_s, input_s = [], []
@@ -100,8 +104,9 @@ def time_training(batches, to_training_batch, module: LandmarkDetectorModule, de
         batch = to_training_batch(next(batches))
         sync(device)
         ready = time.perf_counter()
-        pred = module(batch["image"])
-        loss = module.heatmap_loss(pred, batch["heatmap"], batch["mask"])
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+            pred = module(batch["image"])
+            loss = module.heatmap_loss(pred, batch["heatmap"], batch["mask"])
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -135,6 +140,8 @@ def main(argv=None) -> None:
     parser.add_argument("--stride-mode", default="surgery", choices=STRIDE_MODES)
     parser.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=True,
                         help="fast path: channels_last input and network, as training does (data.channels_last)")
+    parser.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True,
+                        help="also time the fast path under bfloat16 autocast (where the device supports it)")
     parser.add_argument("--num-workers", type=int, default=0, help="DataLoader workers of both pipelines")
     parser.add_argument("--steps", type=int, default=10, help="timed steps per pipeline")
     parser.add_argument("--warmup", type=int, default=2, help="untimed steps first (workers start, kernels warm)")
@@ -171,11 +178,14 @@ def main(argv=None) -> None:
 
         pipelines = {
             "reference": (ReferencePatchDataset(sampler, scene, downsample, seed=args.seed),
-                          collate_reference_items, reference_batch, False),
-            "fast": (sampler.dataset(cache, seed=args.seed), collate_patch_items, fast_batch, args.channels_last),
+                          collate_reference_items, reference_batch, False, False),
+            "fast": (sampler.dataset(cache, seed=args.seed), collate_patch_items, fast_batch, args.channels_last,
+                     False),
         }
+        if args.bf16 and bf16_supported(device.type):
+            pipelines["fast_bf16"] = (*pipelines["fast"][:4], True)
         results = {}
-        for name, (dataset, collate, prepare, channels_last) in pipelines.items():
+        for name, (dataset, collate, prepare, channels_last, bf16) in pipelines.items():
             module = copy.deepcopy(template).to(device)  # same initial weights, own optimiser
             if channels_last:
                 module.to(memory_format=torch.channels_last)
@@ -184,7 +194,7 @@ def main(argv=None) -> None:
                                 num_workers=args.num_workers, drop_last=True, pin_memory=device.type == "cuda",
                                 persistent_workers=args.num_workers > 0)
             batches = endless(loader, shuffle)
-            results[name] = time_training(batches, prepare, module, device, args.warmup, args.steps)
+            results[name] = time_training(batches, prepare, module, device, args.warmup, args.steps, bf16)
             batches.close()
             del batches, loader, module  # stop this pipeline's workers before the next one starts its own
 
@@ -201,13 +211,16 @@ def main(argv=None) -> None:
           f"{count_parameters(template.net) / 1e6:.2f} M parameters; AdamW (conf/optim/official.yaml)")
     print(f"- batch: {args.batch_size} items x {sampler.patches_per_item} patches = {patches} patches of "
           f"{sampler.patch_size} px")
+    if args.bf16 and "fast_bf16" not in results:
+        print(f"- bf16-mixed row skipped: {device.type} has no native bfloat16 kernels here")
     print(f"- command: python {shlex.join(['benchmarks/bench_training.py'] + list(argv or sys.argv[1:]))}\n")
     print("| pipeline | ms / step | of which input wait (ms) | patches/s | est. time / epoch | speed-up | last loss |")
     print("|---|---:|---:|---:|---:|---:|---:|")
     reference_step = statistics.median(results["reference"][0])
-    labels = {"reference": "reference (JPEG decode + per-patch warp per item)",
-              "fast": "fast (image cache + batched build_batch" + (", channels_last)" if args.channels_last else ")")}
-    for name in ("reference", "fast"):
+    fast_label = "fast (image cache + batched build_batch" + (", channels_last" if args.channels_last else "")
+    labels = {"reference": "reference (JPEG decode + per-patch warp per item, float32)",
+              "fast": fast_label + ", float32)", "fast_bf16": fast_label + ", bf16-mixed)"}
+    for name in results:
         step_s, input_s, loss = results[name]
         step = statistics.median(step_s)
         print(f"| {labels[name]} | {1000 * step:.1f} | {1000 * statistics.median(input_s):.1f} | "

@@ -1,7 +1,7 @@
 # Arguments of lightning.Trainer (anything it accepts can be added here or on the command line).
 accelerator: cpu
 devices: 1
-precision: 32-true
+precision: auto      # bf16-mixed where the CPU has native bf16 (AVX512-BF16 / AMX), else 32-true (sldstar.models.precision)
 max_epochs: 4
 max_steps: -1
 max_time: null        # e.g. "00:01:30:00" (DD:HH:MM:SS) stops a member after that long

@@ -231,7 +231,7 @@ class SLD(_Detector):
 
     def _activate(self, heatmaps: torch.Tensor) -> torch.Tensor:
         if self.output_activation == "sigmoid":
-            return torch.sigmoid(heatmaps + self.output_bias)
+            return torch.sigmoid(heatmaps.float() + self.output_bias)  # float32 under autocast, as HeatmapOutput
         return heatmaps
 
     def forward_multiscale(self, images: torch.Tensor) -> dict[int, torch.Tensor]:

@@ -87,7 +87,9 @@ class HeatmapOutput(nn.Module):
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         out = self.conv(features)
-        return torch.sigmoid(out) if self.activation == "sigmoid" else out
+        # In float32 even under bf16 autocast: bf16 resolves a sigmoid near 1 only to ~0.004, too coarse for the
+        # focal loss's positive term.
+        return torch.sigmoid(out.float()) if self.activation == "sigmoid" else out
 
 
 class UpsamplingHead(nn.Module):

@@ -24,6 +24,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from sldstar.io_utils import atomic_write_text, config_hash
+from sldstar.models.precision import resolve_precision
 from sldstar.pipelines.artifacts import plain_config as _plain
 from sldstar.pipelines.prepare import PreparedScene, prepare_from_config
 
@@ -126,8 +127,11 @@ def train_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarra
     callbacks = [checkpoint]
     if logger:
         callbacks.append(LearningRateMonitor(logging_interval="epoch"))
-    trainer = L.Trainer(default_root_dir=str(member_dir), logger=logger, callbacks=callbacks,
-                        **_plain(cfg.trainer))
+    trainer_args = _plain(cfg.trainer)
+    trainer_args["precision"] = resolve_precision(trainer_args.get("precision", "32-true"),
+                                                  trainer_args.get("accelerator", "auto"))
+    log.info("member %d: precision %s", member, trainer_args["precision"])
+    trainer = L.Trainer(default_root_dir=str(member_dir), logger=logger, callbacks=callbacks, **trainer_args)
     last = member_dir / "last.ckpt"
     trainer.fit(module, datamodule=datamodule, ckpt_path=str(last) if (last.exists() and cfg.resume) else None)
     if not best.exists():  # e.g. fast_dev_run: no checkpoint callback runs; keep the weights anyway
