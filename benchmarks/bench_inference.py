@@ -108,7 +108,8 @@ def main(argv=None):
                        a.repeats)
     overhead = (t_det + t_sol) / min(t_seq, t_bat)
     cmd = "python benchmarks/bench_inference.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    print(f"# Ensemble inference, {a.members} x {a.landmarks} SLD* at {a.width}x{a.height}, device {ens.device}")
+    gpu = f" ({torch.cuda.get_device_name(ens.device)})" if ens.device.type == "cuda" else ""
+    print(f"# Ensemble inference, {a.members} x {a.landmarks} SLD* at {a.width}x{a.height}, device {ens.device}{gpu}")
     print(f"machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
           f"torch {torch.__version__}, {torch.get_num_threads()} threads; command: `{cmd.strip()}`\n")
     print("| stage | median time per image (s) | note |\n|---|---|---|")
