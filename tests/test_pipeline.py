@@ -171,3 +171,25 @@ def test_peak_check_reads_a_member_checkpoint_alone(trained):
     assert about["landmarks"] == 20 and about["split"] == "train"
     assert len(offsets.distance_cells) > 0 and np.all(np.isfinite(offsets.distance_cells))
     assert set(offsets.landmark_id) <= set(range(40)) and len(np.unique(offsets.frame)) <= 3
+
+
+def test_batched_inference_gives_the_same_poses(trained, tmp_path):
+    from pathlib import Path
+
+    from sldstar.pipelines.localize import evaluate_ensemble
+
+    cfg = trained[0]
+    (ens,) = [p for p in (Path(cfg.paths.models_dir) / cfg.scene.name).iterdir() if (p / "ensemble.json").exists()]
+    # a low detection threshold so the barely trained tiny networks give the solver something to work with
+    solver = {**dict(cfg.solver), "detection_threshold": 0.0}
+    poses = {}
+    for mode in ("sequential", "batched"):
+        m = evaluate_ensemble(ens, solver_cfg=solver, inference=mode, out_dir=tmp_path / mode, use_cache=False,
+                              progress=False)
+        assert m["predictions_cached"] is False and m["inference"] == mode
+        poses[mode] = np.loadtxt(tmp_path / mode / "poses.txt", usecols=range(1, 13))
+    seq, bat = poses["sequential"], poses["batched"]
+    assert seq[:, 0].sum() >= 1, "no pose solved: the comparison would be empty"
+    np.testing.assert_array_equal(seq[:, 0], bat[:, 0])  # the same images succeed
+    np.testing.assert_array_equal(seq[:, 3], bat[:, 3])  # with the same detections
+    np.testing.assert_allclose(seq[:, 5:], bat[:, 5:], atol=1e-3)  # and the same poses
