@@ -37,6 +37,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -53,6 +54,15 @@ from sldstar.pipelines.train import model_kwargs
 
 REPO = Path(__file__).resolve().parents[1]
 CONF = REPO / "conf"
+
+
+class Pipeline(NamedTuple):
+    """One timed row: its dataset and collate function, the batch preparation, and how the network runs."""
+    dataset: object
+    collate: object
+    prepare: object
+    channels_last: bool
+    bf16: bool
 
 
 def cpu_name() -> str:
@@ -177,13 +187,13 @@ def main(argv=None) -> None:
             return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
         pipelines = {
-            "reference": (ReferencePatchDataset(sampler, scene, downsample, seed=args.seed),
-                          collate_reference_items, reference_batch, False, False),
-            "fast": (sampler.dataset(cache, seed=args.seed), collate_patch_items, fast_batch, args.channels_last,
-                     False),
+            "reference": Pipeline(ReferencePatchDataset(sampler, scene, downsample, seed=args.seed),
+                                  collate_reference_items, reference_batch, channels_last=False, bf16=False),
+            "fast": Pipeline(sampler.dataset(cache, seed=args.seed), collate_patch_items, fast_batch,
+                             channels_last=args.channels_last, bf16=False),
         }
         if args.bf16 and bf16_supported(device.type):
-            pipelines["fast_bf16"] = (*pipelines["fast"][:4], True)
+            pipelines["fast_bf16"] = pipelines["fast"]._replace(bf16=True)
         results = {}
         for name, (dataset, collate, prepare, channels_last, bf16) in pipelines.items():
             module = copy.deepcopy(template).to(device)  # same initial weights, own optimiser

@@ -58,7 +58,7 @@ def test_bf16_mixed_training_step_lowers_the_focal_loss():
         def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
             losses.append(float(outputs["loss"]))
 
-    trainer = L.Trainer(accelerator="cpu", precision=resolve_precision("bf16-mixed", "cpu"), max_steps=4,
+    trainer = L.Trainer(accelerator="cpu", precision="bf16-mixed", max_steps=4,
                         logger=False, enable_checkpointing=False, enable_progress_bar=False,
                         enable_model_summary=False, callbacks=[Record()], limit_val_batches=0)
     trainer.fit(module, train_dataloaders=torch.utils.data.DataLoader([batch] * 4, batch_size=None))

@@ -31,7 +31,6 @@ from sldstar.scene.synthetic import (
     ground_truth_mesh_path,
     load_generation_report,
     load_lighting,
-    monocular_depth_path,
     scene_config_hash,
 )
 from sldstar.scene.synthetic.__main__ import main as cli_main
@@ -90,7 +89,7 @@ def test_indoor6_layout_files_exist_and_read_back(tiny):
         assert Path(f"{stem}pose.txt").is_file() and Path(f"{stem}intrinsics.txt").is_file()
         img = cv2.imread(str(scene.image_path(name)))
         assert img.shape == (cfg.height, cfg.width, 3)
-        depth = read_depth(monocular_depth_path(scene, name))
+        depth = read_depth(scene.mono_depth_path(name))
         assert depth.shape == (cfg.height, cfg.width) and depth.dtype == np.float32
     f_expected = 0.5 * cfg.width / np.tan(np.radians(cfg.hfov_deg) / 2)
     sessions = []
@@ -223,7 +222,7 @@ def test_monocular_depth_is_an_affine_distortion_of_the_true_depth(tiny):
     fitted = []
     for k in (0, 5, 13):
         d_true = mesh_depth(mesh, scene, k)
-        d_mono = read_depth(monocular_depth_path(scene, scene.image_names[k])).astype(np.float64)
+        d_mono = read_depth(scene.mono_depth_path(scene.image_names[k])).astype(np.float64)
         assert np.all(np.isfinite(d_true))
         A = np.stack([d_mono.ravel(), np.ones(d_mono.size)], 1)
         (a, b), *_ = np.linalg.lstsq(A, d_true.ravel(), rcond=None)
@@ -401,7 +400,7 @@ def test_supersampling_antialiases_images_but_keeps_the_pixel_centre_depth(tmp_p
     smooth = generate_quietly(tiny_config(**SMALL, supersample=2), tmp_path / "smooth", "s")
     for name in plain.image_names:
         # Same poses, same pixel-centre depth (hence the same simulated monocular depth, bit for bit).
-        assert (monocular_depth_path(plain, name).read_bytes() == monocular_depth_path(smooth, name).read_bytes())
+        assert (plain.mono_depth_path(name).read_bytes() == smooth.mono_depth_path(name).read_bytes())
         a = cv2.imread(str(plain.image_path(name))).astype(np.float64)
         b = cv2.imread(str(smooth.image_path(name))).astype(np.float64)
         assert 0.5 < np.abs(a - b).mean() < 25  # anti-aliased, not a different picture

@@ -31,6 +31,7 @@ from sldstar.models.heads import (
     _positive_int,
     as_dilations,
     check_output_activation,
+    sigmoid_heatmaps,
 )
 
 NORMALIZE_MODES = ("none", "imagenet", "backbone")
@@ -231,7 +232,7 @@ class SLD(_Detector):
 
     def _activate(self, heatmaps: torch.Tensor) -> torch.Tensor:
         if self.output_activation == "sigmoid":
-            return torch.sigmoid(heatmaps.float() + self.output_bias)  # float32 under autocast, as HeatmapOutput
+            return sigmoid_heatmaps(heatmaps + self.output_bias)
         return heatmaps
 
     def forward_multiscale(self, images: torch.Tensor) -> dict[int, torch.Tensor]:

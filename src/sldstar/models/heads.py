@@ -61,6 +61,12 @@ SIGMOID_PRIOR = 0.01
 SIGMOID_PRIOR_LOGIT = math.log(SIGMOID_PRIOR / (1 - SIGMOID_PRIOR))
 
 
+def sigmoid_heatmaps(logits: torch.Tensor) -> torch.Tensor:
+    """Heatmaps in (0, 1) from logits, in float32 even under bf16 autocast: bf16 resolves a sigmoid near 1 only
+    to ~0.004, too coarse for the focal loss's positive term."""
+    return torch.sigmoid(logits.float())
+
+
 def check_output_activation(activation: str) -> str:
     if activation not in OUTPUT_ACTIVATIONS:
         raise ModelConfigError(f"output_activation must be one of {OUTPUT_ACTIVATIONS}, got {activation!r}")
@@ -87,9 +93,7 @@ class HeatmapOutput(nn.Module):
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         out = self.conv(features)
-        # In float32 even under bf16 autocast: bf16 resolves a sigmoid near 1 only to ~0.004, too coarse for the
-        # focal loss's positive term.
-        return torch.sigmoid(out.float()) if self.activation == "sigmoid" else out
+        return sigmoid_heatmaps(out) if self.activation == "sigmoid" else out
 
 
 class UpsamplingHead(nn.Module):

@@ -21,7 +21,6 @@ from sldstar.scene.synthetic.generate import (
     is_generated,
     load_generation_report,
     load_lighting,
-    monocular_depth_path,
     scene_config_hash,
 )
 from sldstar.scene.synthetic.lighting import PointLight, SessionLighting
@@ -41,6 +40,5 @@ __all__ = [
     "is_generated",
     "load_generation_report",
     "load_lighting",
-    "monocular_depth_path",
     "scene_config_hash",
 ]

@@ -88,11 +88,6 @@ def ground_truth_mesh_path(root: str | os.PathLike, scene: str) -> Path:
     return ground_truth_dir(root, scene) / "mesh.ply"
 
 
-def monocular_depth_path(scene: Indoor6Scene, image_name: str) -> Path:
-    """``<scene>/depth/image-XXXXXX.color.npy``: the simulated (unaligned) monocular depth of an image."""
-    return scene.mono_depth_path(image_name)
-
-
 def scene_config_hash(cfg: SyntheticSceneConfig) -> str:
     """Cache key: hash of the config and :data:`GENERATOR_VERSION`."""
     return config_hash({"config": cfg.to_dict(), "generator_version": GENERATOR_VERSION})
