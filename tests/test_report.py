@@ -57,3 +57,20 @@ def test_report_lists_failed_job(tiny_prepared, data_dir, tmp_path):
     assert out.returncode == 0, out.stderr
     assert "1 of 2 jobs have no metrics" in out.stdout and "ensemble=400x1: failed" in out.stdout
     del main
+
+
+def test_jobs_table_marks_memory_that_predates_the_evaluation(tmp_path):
+    from sldstar.pipelines.report import Job, jobs_table
+
+    base = {"recall_5cm_5deg": 0.5, "peak_memory_mb": 1200.0}
+    jobs = [Job(tmp_path, ("partition=default",), tmp_path, {**base, "peak_memory_from_earlier_work": False}),
+            Job(tmp_path, ("partition=fps",), tmp_path, {**base, "peak_memory_mb": 2060.0,
+                                                          "peak_memory_from_earlier_work": True})]
+    md, csv_text = jobs_table(jobs)
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in md.splitlines() if line.startswith("| partition")}
+    assert "2.06e+03*" in rows["partition=fps"] and "1.2e+03 |" in rows["partition=default"]
+    assert "not the inference figure" in md
+    assert csv_text.splitlines()[0].endswith("peak_memory_from_earlier_work")
+    assert csv_text.splitlines()[2].endswith("True")
+    md_clean, _ = jobs_table(jobs[:1])
+    assert "*" not in md_clean

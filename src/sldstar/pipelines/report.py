@@ -127,15 +127,27 @@ def _fmt(v, scale) -> str:
 def jobs_table(jobs: list[Job]) -> tuple[str, str]:
     """Markdown and CSV of every job (failed and missing ones included, with their status)."""
     head = ["job", "status", *[c[1] for c in COLUMNS]]
-    rows = [[j.label, j.status, *[_fmt((j.metrics or {}).get(k), s) for k, _, s in COLUMNS]] for j in jobs]
+    rows = [[j.label, j.status, *[_fmt((j.metrics or {}).get(k), s) + ("*" if k == "peak_memory_mb" and
+                                                                       _memory_from_earlier_work(j) else "")
+                                  for k, _, s in COLUMNS]] for j in jobs]
     md = "| " + " | ".join(head) + " |\n|" + "---|" * len(head) + "\n"
     md += "".join("| " + " | ".join(r) + " |\n" for r in rows)
+    if any(_memory_from_earlier_work(j) for j in jobs):
+        md += ("\n\\* the process's peak memory was reached before the evaluation (the job trained in the same "
+               "process), so it is not the inference figure; `python src/localize.py run_dir=<ensemble folder>` "
+               "measures that alone.\n")
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["job", "status", *[c[0] for c in COLUMNS]])
+    w.writerow(["job", "status", *[c[0] for c in COLUMNS], "peak_memory_from_earlier_work"])
     for j in jobs:
-        w.writerow([j.label, j.status, *[(j.metrics or {}).get(k, "") for k, _, _ in COLUMNS]])
+        w.writerow([j.label, j.status, *[(j.metrics or {}).get(k, "") for k, _, _ in COLUMNS],
+                    (j.metrics or {}).get("peak_memory_from_earlier_work", "")])
     return md, buf.getvalue()
+
+
+def _memory_from_earlier_work(job: Job) -> bool:
+    """True when a CPU job's peak RSS predates its evaluation (training in the same process dominated it)."""
+    return bool((job.metrics or {}).get("peak_memory_from_earlier_work"))
 
 
 def recall_by_scene(jobs: list[Job]) -> tuple[str, str]:
