@@ -91,10 +91,13 @@ def test_checkpoint_loads_alone_and_predicts(trained):
     assert heat.shape == (1, 20, h // 8, w // 8)
 
 
-def test_resolve_with_other_exponent_uses_cached_predictions(trained, tmp_path):
+def test_resolve_with_other_exponent_uses_cached_predictions(trained, tmp_path, monkeypatch):
     from pathlib import Path
 
+    from sldstar.pipelines import localize
     from sldstar.pipelines.localize import evaluate_ensemble
+
+    monkeypatch.setattr(localize, "RETIME_IMAGES", 2)
 
     cfg = trained[0]
     (ens,) = [p for p in (Path(cfg.paths.models_dir) / cfg.scene.name).iterdir() if (p / "ensemble.json").exists()]
@@ -103,6 +106,8 @@ def test_resolve_with_other_exponent_uses_cached_predictions(trained, tmp_path):
     solver["weight_exponent"] = 1.0
     m = evaluate_ensemble(ens, solver_cfg=solver, out_dir=tmp_path, progress=False)
     assert m["predictions_cached"] is True
+    # the cached detections are re-timed in this job, on RETIME_IMAGES images
+    assert m["timed_images"] == 2 < m["num_images"] and m["time_network_s"] > 0
     assert (tmp_path / "metrics.json").exists() and (tmp_path / "poses.txt").exists()
     lines = (tmp_path / "poses.txt").read_text().splitlines()
     assert lines[0].startswith("# image_name") and len(lines) == 1 + m["num_images"]

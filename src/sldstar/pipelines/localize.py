@@ -7,12 +7,13 @@ Outputs in the output folder (the Hydra run dir):
 
 - ``metrics.json``: the keys of sldstar.evaluation.metrics (recall as a fraction, medians, detection errors) plus
   ``time_network_s`` / ``time_detection_s`` / ``time_solver_s`` (median per image), ``model_size_mb`` (fp32
-  weights of all members), ``checkpoint_size_mb`` (files on disk), ``peak_memory_mb``, ``predictions_cached``.
+  weights of all members), ``checkpoint_size_mb`` (files on disk), ``peak_memory_mb``, ``predictions_cached``,
+  ``timed_images`` (the images the times are medians over: all, or RETIME_IMAGES for cached detections).
 - ``poses.txt``: one line per image, columns documented in its header and in the README.
 
 Detections are cached in ``<ensemble>/predictions/<split>-<hash>.npz``, keyed by the checkpoints (size and mtime),
-the images and the detection settings; a solver-only change (weight exponent, thresholds) re-solves from the cache
-without running the networks.
+the images and the detection settings; a solver-only change (weight exponent, thresholds) re-solves from the cache,
+running the networks only on RETIME_IMAGES images to time them in this job.
 """
 
 from __future__ import annotations
@@ -62,14 +63,18 @@ def _rotmat_to_quat(R):
     return np.array([w, x, y, z])
 
 
+RETIME_IMAGES = 8  # images re-timed when the detections come from the cache
+
+
 def predict(ensemble, ensemble_dir: Path, scene, frame_ids: np.ndarray, detection: dict, inference: str,
             downsample: int, use_cache: bool = True, progress: bool = True) -> dict:
     """Detections of the ensemble on the given frames (cached). Returns arrays peak (n,N), uv (n,N,2),
-    detected (n,N), K (n,3,3) at network resolution, time_network (n,), time_detection (n,)."""
-    from tqdm import tqdm
+    detected (n,N), K (n,3,3) at network resolution, and time_network / time_detection (k,) in seconds for the
+    first k frames: k = n when the networks ran, k = RETIME_IMAGES when the detections came from the cache.
 
-    from sldstar.data.image_cache import load_resized_image, training_intrinsics
-
+    Cached detections are re-timed on a few images rather than trusting the stored times: those were measured
+    whenever the cache was written (another process, maybe a busy machine), and a sweep's time axis must compare
+    jobs measured under the same conditions."""
     ckpts = sorted(ensemble_dir.glob("member_*/best.ckpt"))
     key = {"checkpoints": fingerprint(ckpts), "frames": [scene.image_names[i] for i in frame_ids],
            "detection": detection, "downsample": downsample, "scene": str(scene.scene_dir)}
@@ -77,8 +82,25 @@ def predict(ensemble, ensemble_dir: Path, scene, frame_ids: np.ndarray, detectio
     if use_cache and cache.exists():
         with np.load(cache) as z:
             out = {k: z[k] for k in z.files}
+        timed = _run_networks(ensemble, scene, frame_ids[:RETIME_IMAGES], detection, inference, downsample,
+                              progress=False)
+        out["time_network"], out["time_detection"] = timed["time_network"], timed["time_detection"]
         out["cached"] = True
         return out
+    out = _run_networks(ensemble, scene, frame_ids, detection, inference, downsample, progress)
+    with atomic_path(cache) as tmp:
+        np.savez(tmp, **out)
+    out["cached"] = False
+    return out
+
+
+def _run_networks(ensemble, scene, frame_ids: np.ndarray, detection: dict, inference: str, downsample: int,
+                  progress: bool) -> dict:
+    """Run the ensemble and the heatmap detection on each frame, timing both (the arrays of predict)."""
+    from tqdm import tqdm
+
+    from sldstar.data.image_cache import load_resized_image, training_intrinsics
+
     n, N = len(frame_ids), len(ensemble.landmark_ids)
     out = {"peak": np.zeros((n, N), np.float32), "uv": np.zeros((n, N, 2), np.float32),
            "detected": np.zeros((n, N), bool), "K": np.zeros((n, 3, 3)), "time_network": np.zeros(n),
@@ -102,9 +124,6 @@ def predict(ensemble, ensemble_dir: Path, scene, frame_ids: np.ndarray, detectio
         t2 = time.perf_counter()
         out["peak"][row], out["uv"][row], out["detected"][row] = det.peak[0], det.uv[0], det.detected[0]
         out["K"][row], out["time_network"][row], out["time_detection"][row] = K, t1 - t0, t2 - t1
-    with atomic_path(cache) as tmp:
-        np.savez(tmp, **out)
-    out["cached"] = False
     return out
 
 
@@ -168,7 +187,10 @@ def evaluate_ensemble(ensemble_dir, split: str = "test", solver_cfg=None, infere
         "time_network_s": float(np.median(pred["time_network"])),
         "time_detection_s": float(np.median(pred["time_detection"])),
         "time_solver_s": float(np.median(t_solve)),
-        "time_per_image_s": float(np.median(pred["time_network"] + pred["time_detection"] + t_solve)),
+        # per-image sums over the timed frames (all of them, or the first RETIME_IMAGES of a cached run)
+        "time_per_image_s": float(np.median(pred["time_network"] + pred["time_detection"]
+                                            + t_solve[:len(pred["time_network"])])),
+        "timed_images": int(len(pred["time_network"])),
         "model_size_mb": ensemble.checkpoint_bytes / 2**20, "checkpoint_size_mb": ckpt_mb,
         "peak_memory_mb": (torch.cuda.max_memory_allocated() / 2**20 if ensemble.device.type == "cuda"
                            else peak_rss_mb),
