@@ -113,3 +113,21 @@ def test_bad_input_raises():
     with pytest.raises(PartitionError, match="NaN or inf"):
         partition_landmarks(bad, 2, "kmeans")
     assert issubclass(PartitionError, ValueError)
+
+
+def test_part_coverage_counts_images_that_see_any_landmark_of_a_part():
+    from sldstar.landmarks.partition import part_coverage
+
+    # 4 landmarks x 5 images; images 0-3 are the training split, image 4 is not
+    vis = np.array([[1, 1, 0, 0, 1],
+                    [0, 1, 0, 0, 1],
+                    [0, 0, 0, 1, 1],
+                    [0, 0, 0, 0, 1]])
+    cov = part_coverage(vis, [np.array([0, 1]), np.array([2, 3])], np.arange(4))
+    np.testing.assert_allclose(cov, [0.5, 0.25])
+    # a spatial split of a scene seen room by room covers fewer images per part than an interleaved one
+    rooms = np.kron(np.eye(2, dtype=int), np.ones((3, 4), dtype=int))  # 6 landmarks, 8 images, 2 rooms
+    spatial = part_coverage(rooms, [np.array([0, 1, 2]), np.array([3, 4, 5])], np.arange(8))
+    interleaved = part_coverage(rooms, [np.array([0, 3, 4]), np.array([1, 2, 5])], np.arange(8))
+    np.testing.assert_allclose(spatial, [0.5, 0.5])
+    np.testing.assert_allclose(interleaved, [1.0, 1.0])

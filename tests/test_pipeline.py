@@ -68,6 +68,7 @@ def test_train_writes_ensemble_and_metrics(trained):
     manifest = json.loads((ens / "ensemble.json").read_text())
     ids = np.concatenate([m["landmark_ids"] for m in manifest["members"]])
     np.testing.assert_array_equal(np.sort(ids), np.arange(40))
+    assert all(0.0 < m["train_image_coverage"] <= 1.0 for m in manifest["members"])
     metrics = json.loads((run_dir / "metrics.json").read_text())
     assert set(METRIC_KEYS) <= set(metrics)
     assert metrics["recall_5cm_5deg"] == recall and 0.0 <= recall <= 1.0

@@ -37,6 +37,9 @@ def test_report_tables_and_plots(weight_sweep, tmp_path):
     assert "solver.weight_exponent=0" in md and "solver.weight_exponent=2" in md
     csv_lines = (tmp_path / "report" / "jobs.csv").read_text().splitlines()
     assert csv_lines[0].startswith("job,status,recall_5cm_5deg") and len(csv_lines) == 3
+    # the worst member's training-image coverage, read from each job's ensemble.json
+    assert "train_image_coverage_min" in csv_lines[0]
+    assert all(0.0 < j.metrics["train_image_coverage_min"] <= 1.0 for j in result["jobs"])
     assert (tmp_path / "report" / "accuracy_vs_speed.png").stat().st_size > 1000
     assert (tmp_path / "report" / "label_quality.png").exists()
     # the second job re-solved from the first job's cached detections

@@ -29,7 +29,7 @@ import numpy as np
 from scipy import sparse
 from scipy.optimize import linprog
 
-__all__ = ["PARTITION_CRITERIA", "PartitionError", "part_sizes", "partition_landmarks"]
+__all__ = ["PARTITION_CRITERIA", "PartitionError", "part_coverage", "part_sizes", "partition_landmarks"]
 
 PARTITION_CRITERIA = ("default", "random", "kmeans", "fps")
 
@@ -79,6 +79,14 @@ def partition_landmarks(xyz_N3, num_parts: int, criterion: str, seed: int = 0) -
     else:
         labels = _farthest_point_labels(points, num_parts, rng)
     return _parts_from_labels(labels, num_parts)
+
+
+def part_coverage(visibility_NM: np.ndarray, parts: list[np.ndarray], image_ids: np.ndarray) -> np.ndarray:
+    """Per part: the fraction of the given images (e.g. the training split) that see at least one of its
+    landmarks, shape (num_parts,). An image seeing none gives that part's network no positive patch, so a
+    spatial split (kmeans, fps) trains each network on fewer images than a split across the whole scene."""
+    seen = np.asarray(visibility_NM)[:, np.asarray(image_ids)] > 0
+    return np.array([seen[np.asarray(ids)].any(axis=0).mean() if len(image_ids) else 0.0 for ids in parts])
 
 
 def _parts_from_labels(labels: np.ndarray, num_parts: int) -> list[np.ndarray]:

@@ -7,7 +7,7 @@ Jobs without metrics are listed as missing or failed, never dropped.
 Outputs (in ``--out``, default ``<first sweep>/report``):
 - ``jobs.md`` / ``jobs.csv``: one row per job: swept values, recall at 5 cm/5 deg and 10 cm/10 deg, median errors,
   time per image (network / detection / solver), model size, peak memory, median angular error (all detections
-  and the first 100 landmarks), detections per image;
+  and the first 100 landmarks), detections per image, and the worst member's training-image coverage;
 - ``recall_by_scene.md`` / ``.csv``: recall at 5 cm/5 deg per scene and the average (the paper's table shape), when
   the sweeps cover several scenes (or one: then it is one column plus the average);
 - ``accuracy_vs_speed.png`` (paper Fig. 5), ``recall_vs_landmarks.png`` (capacity sweeps),
@@ -38,6 +38,9 @@ COLUMNS = [
     ("median_angular_err_deg", "ang. err (°)", 1.0),
     ("median_angular_err_deg_first100", "ang. err first 100 (°)", 1.0),
     ("detections_per_image", "det./img", 1.0),
+    # from the ensemble's ensemble.json, not metrics.json: the worst member's share of training images that see
+    # any of its landmarks (a spatial partition leaves some networks without positives in many images)
+    ("train_image_coverage_min", "train coverage, min (%)", 100.0),
 ]
 
 
@@ -110,12 +113,23 @@ def collect(sweeps: list[Path]) -> list[Job]:
             job = Job(sweep, expected, folder)
             if folder is not None:
                 if (folder / "metrics.json").is_file():
-                    job.metrics = json.loads((folder / "metrics.json").read_text())
+                    job.metrics = _with_coverage(json.loads((folder / "metrics.json").read_text()))
                 cfg_file = folder / ".hydra" / "config.yaml"
                 if cfg_file.is_file():
                     job.config = _resolved(cfg_file)
             jobs.append(job)
     return jobs
+
+
+def _with_coverage(metrics: dict) -> dict:
+    """Add ``train_image_coverage_min`` from the evaluated ensemble's manifest (when it records coverage)."""
+    manifest = Path(metrics.get("ensemble_dir", "")) / "ensemble.json"
+    if metrics.get("ensemble_dir") and manifest.is_file():
+        cov = [m["train_image_coverage"] for m in json.loads(manifest.read_text())["members"]
+               if "train_image_coverage" in m]
+        if cov:
+            return {**metrics, "train_image_coverage_min": min(cov)}
+    return metrics
 
 
 def _fmt(v, scale) -> str:

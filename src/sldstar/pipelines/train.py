@@ -149,13 +149,17 @@ def _score(checkpoint) -> float | None:
     return None if s is None else float(s)
 
 
-def write_manifest(out_dir: Path, cfg: DictConfig, prepared: PreparedScene, parts: list[np.ndarray]) -> None:
+def write_manifest(out_dir: Path, cfg: DictConfig, prepared: PreparedScene, parts: list[np.ndarray],
+                   coverage: np.ndarray) -> None:
+    """ensemble.json: scene, landmark ids and checkpoint per member, and each member's training-image coverage
+    (fraction of training images that see at least one of its landmarks, by the training labels)."""
     manifest = {
         "scene": {"root": str(prepared.scene.root), "name": prepared.scene.name,
                   "landmarks": str(prepared.landmarks_path), "image_downsample": cfg.scene.image_downsample},
         "ensemble": cfg.ensemble.name, "partition": cfg.partition.criterion,
-        "members": [{"member": k, "landmark_ids": ids.tolist(), "checkpoint": f"member_{k}/{BEST_CKPT}"}
-                    for k, ids in enumerate(parts)],
+        "members": [{"member": k, "landmark_ids": ids.tolist(), "checkpoint": f"member_{k}/{BEST_CKPT}",
+                     "train_image_coverage": round(float(c), 4)}
+                    for k, (ids, c) in enumerate(zip(parts, coverage, strict=True))],
     }
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out_dir / "ensemble.json", json.dumps(manifest, indent=1))
@@ -168,7 +172,7 @@ def members_finished(out_dir: Path, num_members: int) -> bool:
 
 def run(cfg: DictConfig):
     """Hydra entry: returns the ensemble's recall at 5 cm / 5 deg (for sweepers), or None if not evaluated."""
-    from sldstar.landmarks.partition import partition_landmarks
+    from sldstar.landmarks.partition import part_coverage, partition_landmarks
 
     L.seed_everything(cfg.seed, workers=True)
     run_dir = Path(_hydra_run_dir())
@@ -180,8 +184,11 @@ def run(cfg: DictConfig):
     landmarks = prepared.landmarks
     visibility = prepared.visibility(cfg.visibility.source)
     parts = partition_landmarks(landmarks[: a * b], b, cfg.partition.criterion, seed=cfg.partition.seed)
+    coverage = part_coverage(visibility, parts, prepared.scene.split_indices("train"))
+    log.info("partition %s: training images that see any of a member's landmarks: %s", cfg.partition.criterion,
+             ", ".join(f"{100 * c:.0f} %" for c in coverage))
     out_dir = ensemble_dir(cfg, prepared)
-    write_manifest(out_dir, cfg, prepared, parts)
+    write_manifest(out_dir, cfg, prepared, parts, coverage)
     atomic_write_text(run_dir / "ensemble_dir.txt", f"{out_dir}\n")
     members = range(b) if cfg.ensemble.member is None else [int(cfg.ensemble.member)]
     for k in members:
