@@ -72,7 +72,7 @@ def test_jobs_table_marks_memory_that_predates_the_evaluation(tmp_path):
     md, csv_text = jobs_table(jobs)
     rows = {line.split(" | ")[0].lstrip("| "): line for line in md.splitlines() if line.startswith("| partition")}
     assert "2.06e+03*" in rows["partition=fps"] and "1.2e+03 |" in rows["partition=default"]
-    assert "not the inference figure" in md
+    assert "not this job's inference figure" in md
     assert csv_text.splitlines()[0].endswith("peak_memory_from_earlier_work")
     assert csv_text.splitlines()[2].endswith("True")
     md_clean, _ = jobs_table(jobs[:1])

@@ -147,9 +147,9 @@ def jobs_table(jobs: list[Job]) -> tuple[str, str]:
     md = "| " + " | ".join(head) + " |\n|" + "---|" * len(head) + "\n"
     md += "".join("| " + " | ".join(r) + " |\n" for r in rows)
     if any(_memory_from_earlier_work(j) for j in jobs):
-        md += ("\n\\* the process's peak memory was reached before the evaluation (the job trained in the same "
-               "process), so it is not the inference figure; `python src/localize.py run_dir=<ensemble folder>` "
-               "measures that alone.\n")
+        md += ("\n\\* the process's peak memory was reached before this evaluation (by training, or by an earlier "
+               "job of the same sweep process), so it is not this job's inference figure; "
+               "`python src/localize.py run_dir=<ensemble folder>` measures that alone.\n")
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(["job", "status", *[c[0] for c in COLUMNS], "peak_memory_from_earlier_work"])
@@ -160,7 +160,7 @@ def jobs_table(jobs: list[Job]) -> tuple[str, str]:
 
 
 def _memory_from_earlier_work(job: Job) -> bool:
-    """True when a CPU job's peak RSS predates its evaluation (training in the same process dominated it)."""
+    """True when a CPU job's peak RSS predates its evaluation (training or an earlier job of the process set it)."""
     return bool((job.metrics or {}).get("peak_memory_from_earlier_work"))
 
 
