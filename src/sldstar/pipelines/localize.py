@@ -88,8 +88,8 @@ def predict(ensemble, ensemble_dir: Path, scene, frame_ids: np.ndarray, detectio
         out["cached"] = True
         return out
     out = _run_networks(ensemble, scene, frame_ids, detection, inference, downsample, progress)
-    with atomic_path(cache) as tmp:
-        np.savez(tmp, **out)
+    with atomic_path(cache) as tmp:  # detections only: a cached run re-times itself
+        np.savez(tmp, **{k: v for k, v in out.items() if not k.startswith("time_")})
     out["cached"] = False
     return out
 

@@ -123,8 +123,8 @@ def collect(sweeps: list[Path]) -> list[Job]:
 
 def _with_coverage(metrics: dict) -> dict:
     """Add ``train_image_coverage_min`` from the evaluated ensemble's manifest (when it records coverage)."""
-    manifest = Path(metrics.get("ensemble_dir", "")) / "ensemble.json"
-    if metrics.get("ensemble_dir") and manifest.is_file():
+    manifest = Path(metrics["ensemble_dir"]) / "ensemble.json" if metrics.get("ensemble_dir") else None
+    if manifest is not None and manifest.is_file():
         cov = [m["train_image_coverage"] for m in json.loads(manifest.read_text())["members"]
                if "train_image_coverage" in m]
         if cov:
@@ -141,9 +141,7 @@ def _fmt(v, scale) -> str:
 def jobs_table(jobs: list[Job]) -> tuple[str, str]:
     """Markdown and CSV of every job (failed and missing ones included, with their status)."""
     head = ["job", "status", *[c[1] for c in COLUMNS]]
-    rows = [[j.label, j.status, *[_fmt((j.metrics or {}).get(k), s) + ("*" if k == "peak_memory_mb" and
-                                                                       _memory_from_earlier_work(j) else "")
-                                  for k, _, s in COLUMNS]] for j in jobs]
+    rows = [[j.label, j.status, *[_cell(j, k, s) for k, _, s in COLUMNS]] for j in jobs]
     md = "| " + " | ".join(head) + " |\n|" + "---|" * len(head) + "\n"
     md += "".join("| " + " | ".join(r) + " |\n" for r in rows)
     if any(_memory_from_earlier_work(j) for j in jobs):
@@ -157,6 +155,12 @@ def jobs_table(jobs: list[Job]) -> tuple[str, str]:
         w.writerow([j.label, j.status, *[(j.metrics or {}).get(k, "") for k, _, _ in COLUMNS],
                     (j.metrics or {}).get("peak_memory_from_earlier_work", "")])
     return md, buf.getvalue()
+
+
+def _cell(job: Job, key: str, scale: float) -> str:
+    """A formatted metric; a peak memory set before the evaluation is starred (see the table's footnote)."""
+    star = "*" if key == "peak_memory_mb" and _memory_from_earlier_work(job) else ""
+    return _fmt((job.metrics or {}).get(key), scale) + star
 
 
 def _memory_from_earlier_work(job: Job) -> bool:
