@@ -62,9 +62,10 @@ def test_train_writes_ensemble_and_metrics(trained):
     from sldstar.evaluation.metrics import METRIC_KEYS
 
     cfg, recall, run_dir = trained
-    models = Path(cfg.paths.models_dir) / cfg.scene.name
-    (ens,) = [p for p in models.iterdir() if p.name.startswith("sldstar-20x2-default-mesh")]
-    assert (run_dir / "ensemble_dir.txt").read_text().strip() == str(ens)
+    # other test modules train into the same session data folder, so find this run's ensemble by its pointer
+    ens = Path((run_dir / "ensemble_dir.txt").read_text().strip())
+    assert ens.parent == Path(cfg.paths.models_dir) / cfg.scene.name
+    assert ens.name.startswith("sldstar-20x2-default-mesh")
     manifest = json.loads((ens / "ensemble.json").read_text())
     ids = np.concatenate([m["landmark_ids"] for m in manifest["members"]])
     np.testing.assert_array_equal(np.sort(ids), np.arange(40))
@@ -76,14 +77,12 @@ def test_train_writes_ensemble_and_metrics(trained):
 
 
 def test_checkpoint_loads_alone_and_predicts(trained):
-    from pathlib import Path
-
     import torch
 
     from sldstar.models.lightning_module import LandmarkDetectorModule
+    from sldstar.pipelines.localize import find_ensemble_dir
 
-    cfg = trained[0]
-    (ckpt,) = list((Path(cfg.paths.models_dir) / cfg.scene.name).glob("*/member_0/best.ckpt"))
+    ckpt = find_ensemble_dir(trained[2]) / "member_0" / "best.ckpt"
     module = LandmarkDetectorModule.load_from_checkpoint(ckpt, map_location="cpu").eval()
     w, h = module.hparams.image_size
     assert module.landmarks_xyz.shape == (20, 3) and module.output_stride == 8
@@ -93,15 +92,12 @@ def test_checkpoint_loads_alone_and_predicts(trained):
 
 
 def test_resolve_with_other_exponent_uses_cached_predictions(trained, tmp_path, monkeypatch):
-    from pathlib import Path
-
     from sldstar.pipelines import localize
-    from sldstar.pipelines.localize import evaluate_ensemble
+    from sldstar.pipelines.localize import evaluate_ensemble, find_ensemble_dir
 
     monkeypatch.setattr(localize, "RETIME_IMAGES", 2)
-
-    cfg = trained[0]
-    (ens,) = [p for p in (Path(cfg.paths.models_dir) / cfg.scene.name).iterdir() if (p / "ensemble.json").exists()]
+    cfg, _, run_dir = trained
+    ens = find_ensemble_dir(run_dir)
     solver = dict(cfg.solver)  # the training run's detection settings, only the exponent changes
     assert solver["weight_exponent"] != 1.0
     solver["weight_exponent"] = 1.0
@@ -167,12 +163,10 @@ def test_localizer_api_and_figure(trained, tmp_path):
 
 
 def test_peak_check_reads_a_member_checkpoint_alone(trained):
-    from pathlib import Path
-
     from sldstar.evaluation.peak_check import check_checkpoint
+    from sldstar.pipelines.localize import find_ensemble_dir
 
-    cfg = trained[0]
-    (ckpt,) = list((Path(cfg.paths.models_dir) / cfg.scene.name).glob("*/member_0/best.ckpt"))
+    ckpt = find_ensemble_dir(trained[2]) / "member_0" / "best.ckpt"
     offsets, about = check_checkpoint(ckpt, split="train", max_images=3)
     assert about["landmarks"] == 20 and about["split"] == "train"
     assert len(offsets.distance_cells) > 0 and np.all(np.isfinite(offsets.distance_cells))
@@ -180,12 +174,10 @@ def test_peak_check_reads_a_member_checkpoint_alone(trained):
 
 
 def test_batched_inference_gives_the_same_poses(trained, tmp_path):
-    from pathlib import Path
+    from sldstar.pipelines.localize import evaluate_ensemble, find_ensemble_dir
 
-    from sldstar.pipelines.localize import evaluate_ensemble
-
-    cfg = trained[0]
-    (ens,) = [p for p in (Path(cfg.paths.models_dir) / cfg.scene.name).iterdir() if (p / "ensemble.json").exists()]
+    cfg, _, run_dir = trained
+    ens = find_ensemble_dir(run_dir)
     # a low detection threshold so the barely trained tiny networks give the solver something to work with
     solver = {**dict(cfg.solver), "detection_threshold": 0.0}
     poses = {}
@@ -199,3 +191,46 @@ def test_batched_inference_gives_the_same_poses(trained, tmp_path):
     np.testing.assert_array_equal(seq[:, 0], bat[:, 0])  # the same images succeed
     np.testing.assert_array_equal(seq[:, 3], bat[:, 3])  # with the same detections
     np.testing.assert_allclose(seq[:, 5:], bat[:, 5:], atol=1e-3)  # and the same poses
+
+
+def test_time_guard_is_recorded_and_a_larger_guard_resumes(tiny_prepared, tiny_overrides, tmp_path, monkeypatch):
+    """trainer.max_time is not in the ensemble key: a member it stopped is marked in done.json, reused while the
+    guard stays, and trained to its last epoch once the guard is lifted (same ensemble folder)."""
+    from sldstar.pipelines.train import ensemble_dir, run
+
+    monkeypatch.chdir(tmp_path)
+    base = [*tiny_overrides, f"paths.models_dir={tmp_path / 'models'}", "ensemble=20x1", "trainer=cpu",
+            "trainer.max_epochs=6", "trainer.limit_train_batches=2", "trainer.enable_progress_bar=false",
+            "data.patch_size=32", "data.batch_size=2", "data.num_workers=0", "data.val_max_images=1",
+            "scene.image_downsample=1", "evaluate=false"]
+
+    def train(max_time):
+        cfg = compose_config("train", [*base, f"trainer.max_time={max_time}"])
+        run(cfg)
+        member = ensemble_dir(cfg, tiny_prepared) / "member_0"
+        return member, json.loads((member / "done.json").read_text())
+
+    member, stopped = train("00:00:00:01")
+    assert stopped["stopped_by_max_time"] is True and 1 <= stopped["epochs"] < 6  # whole epochs only
+    assert stopped["max_time"] == "00:00:00:01"
+    written = {f: (member / f).stat().st_mtime_ns for f in ("done.json", "best.ckpt")}
+    again_dir, again = train("00:00:00:01")  # same guard: reused as it is, nothing trained or rewritten
+    assert again_dir == member and again == stopped
+    assert {f: (member / f).stat().st_mtime_ns for f in written} == written
+    lifted_dir, lifted = train("null")
+    assert lifted_dir == member and lifted["stopped_by_max_time"] is False and lifted["epochs"] == 6
+    # last.ckpt is the newest epoch (what a resume continues from), whether or not that epoch was the best
+    import torch
+
+    last = torch.load(member / "last.ckpt", map_location="cpu", weights_only=False)
+    assert (last["epoch"], last["global_step"]) == (5, 12)
+
+
+def test_guard_comparison():
+    from sldstar.pipelines.train import _guard_raised
+
+    assert _guard_raised("00:00:32:00", "00:01:30:00") and not _guard_raised("00:01:30:00", "00:00:32:00")
+    assert _guard_raised("00:00:32:00", None) and not _guard_raised(None, "00:00:32:00")
+    assert _guard_raised({"minutes": 32}, {"hours": 1})
+    with pytest.raises(ValueError, match="DD:HH:MM:SS"):
+        _guard_raised("32:00", "00:01:00:00")
