@@ -73,7 +73,24 @@ def test_jobs_table_marks_memory_that_predates_the_evaluation(tmp_path):
     rows = {line.split(" | ")[0].lstrip("| "): line for line in md.splitlines() if line.startswith("| partition")}
     assert "2.06e+03*" in rows["partition=fps"] and "1.2e+03 |" in rows["partition=default"]
     assert "not this job's inference figure" in md
-    assert csv_text.splitlines()[0].endswith("peak_memory_from_earlier_work")
-    assert csv_text.splitlines()[2].endswith("True")
+    assert csv_text.splitlines()[0].endswith("peak_memory_from_earlier_work,members_stopped_by_max_time")
+    assert csv_text.splitlines()[2].endswith("True,")
     md_clean, _ = jobs_table(jobs[:1])
-    assert "*" not in md_clean
+    assert "*" not in md_clean and "†" not in md_clean
+
+
+def test_jobs_table_marks_ensembles_the_time_guard_cut_short(tmp_path):
+    import json
+
+    from sldstar.pipelines.report import Job, _with_training_record, jobs_table
+
+    ens = tmp_path / "ens"
+    for k, stopped in enumerate([False, True]):
+        (ens / f"member_{k}").mkdir(parents=True)
+        (ens / f"member_{k}" / "done.json").write_text(json.dumps({"stopped_by_max_time": stopped, "epochs": 29}))
+    (ens / "ensemble.json").write_text(json.dumps({"members": [{"member": 0}, {"member": 1}]}))
+    metrics = _with_training_record({"recall_5cm_5deg": 0.45, "ensemble_dir": str(ens)})
+    assert metrics["members_stopped_by_max_time"] == [1]
+    md, csv_text = jobs_table([Job(tmp_path, ("visibility=sfm",), tmp_path, metrics)])
+    assert "45.0†" in md and "trainer.max_time stopped" in md
+    assert csv_text.splitlines()[1].endswith(",1")

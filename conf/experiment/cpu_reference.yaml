@@ -9,4 +9,6 @@ optim:
   lr_step_epochs: 12         # halve the learning rate twice within the CPU budget (official: every 40 of 200)
 trainer:
   max_epochs: 30
-  max_time: "00:00:32:00"    # per member; a guard, 30 epochs take about 24 min here
+  # per member, a guard against a stalled machine, not a budget: 30 epochs take 24-35 min here (SLD* with 20 to 300
+  # landmarks), an SLD network about twice that. It is not in the ensemble key; done.json records a member it stopped.
+  max_time: "00:01:30:00"

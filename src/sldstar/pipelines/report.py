@@ -7,7 +7,8 @@ Jobs without metrics are listed as missing or failed, never dropped.
 Outputs (in ``--out``, default ``<first sweep>/report``):
 - ``jobs.md`` / ``jobs.csv``: one row per job: swept values, recall at 5 cm/5 deg and 10 cm/10 deg, median errors,
   time per image (network / detection / solver), model size, peak memory, median angular error (all detections
-  and the first 100 landmarks), detections per image, and the worst member's training-image coverage;
+  and the first 100 landmarks), detections per image, the worst member's training-image coverage, and which
+  members trainer.max_time stopped early (marked †);
 - ``recall_by_scene.md`` / ``.csv``: recall at 5 cm/5 deg per scene and the average (the paper's table shape), when
   the sweeps cover several scenes (or one: then it is one column plus the average);
 - ``accuracy_vs_speed.png`` (paper Fig. 5), ``recall_vs_landmarks.png`` (capacity sweeps),
@@ -113,7 +114,7 @@ def collect(sweeps: list[Path]) -> list[Job]:
             job = Job(sweep, expected, folder)
             if folder is not None:
                 if (folder / "metrics.json").is_file():
-                    job.metrics = _with_coverage(json.loads((folder / "metrics.json").read_text()))
+                    job.metrics = _with_training_record(json.loads((folder / "metrics.json").read_text()))
                 cfg_file = folder / ".hydra" / "config.yaml"
                 if cfg_file.is_file():
                     job.config = _resolved(cfg_file)
@@ -121,15 +122,18 @@ def collect(sweeps: list[Path]) -> list[Job]:
     return jobs
 
 
-def _with_coverage(metrics: dict) -> dict:
-    """Add ``train_image_coverage_min`` from the evaluated ensemble's manifest (when it records coverage)."""
-    manifest = Path(metrics["ensemble_dir"]) / "ensemble.json" if metrics.get("ensemble_dir") else None
-    if manifest is not None and manifest.is_file():
-        cov = [m["train_image_coverage"] for m in json.loads(manifest.read_text())["members"]
-               if "train_image_coverage" in m]
-        if cov:
-            return {**metrics, "train_image_coverage_min": min(cov)}
-    return metrics
+def _with_training_record(metrics: dict) -> dict:
+    """Add what the evaluated ensemble's folder records about its training: ``train_image_coverage_min`` from
+    ``ensemble.json`` (when it records coverage) and ``members_stopped_by_max_time`` from the members' done.json."""
+    ensemble = Path(metrics["ensemble_dir"]) if metrics.get("ensemble_dir") else None
+    if ensemble is None or not (ensemble / "ensemble.json").is_file():
+        return metrics
+    members = json.loads((ensemble / "ensemble.json").read_text())["members"]
+    cov = [m["train_image_coverage"] for m in members if "train_image_coverage" in m]
+    done = [ensemble / f"member_{m['member']}" / "done.json" for m in members]
+    stopped = [k for k, d in enumerate(done) if d.is_file() and json.loads(d.read_text()).get("stopped_by_max_time")]
+    return {**metrics, **({"train_image_coverage_min": min(cov)} if cov else {}),
+            "members_stopped_by_max_time": stopped}
 
 
 def _fmt(v, scale) -> str:
@@ -144,23 +148,34 @@ def jobs_table(jobs: list[Job]) -> tuple[str, str]:
     rows = [[j.label, j.status, *[_cell(j, k, s) for k, _, s in COLUMNS]] for j in jobs]
     md = "| " + " | ".join(head) + " |\n|" + "---|" * len(head) + "\n"
     md += "".join("| " + " | ".join(r) + " |\n" for r in rows)
+    if any(_stopped_by_guard(j) for j in jobs):
+        md += ("\n† trainer.max_time stopped at least one of this ensemble's networks before its last epoch "
+               "(`members_stopped_by_max_time` in jobs.csv); rerun with a larger trainer.max_time to finish them.\n")
     if any(_memory_from_earlier_work(j) for j in jobs):
         md += ("\n\\* the process's peak memory was reached before this evaluation (by training, or by an earlier "
                "job of the same sweep process), so it is not this job's inference figure; "
                "`python src/localize.py run_dir=<ensemble folder>` measures that alone.\n")
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["job", "status", *[c[0] for c in COLUMNS], "peak_memory_from_earlier_work"])
+    extra = ["peak_memory_from_earlier_work", "members_stopped_by_max_time"]
+    w.writerow(["job", "status", *[c[0] for c in COLUMNS], *extra])
     for j in jobs:
-        w.writerow([j.label, j.status, *[(j.metrics or {}).get(k, "") for k, _, _ in COLUMNS],
-                    (j.metrics or {}).get("peak_memory_from_earlier_work", "")])
+        m = j.metrics or {}
+        w.writerow([j.label, j.status, *[m.get(k, "") for k, _, _ in COLUMNS],
+                    m.get(extra[0], ""), " ".join(map(str, m.get(extra[1], [])))])
     return md, buf.getvalue()
 
 
 def _cell(job: Job, key: str, scale: float) -> str:
-    """A formatted metric; a peak memory set before the evaluation is starred (see the table's footnote)."""
-    star = "*" if key == "peak_memory_mb" and _memory_from_earlier_work(job) else ""
-    return _fmt((job.metrics or {}).get(key), scale) + star
+    """A formatted metric, marked as the table's footnotes say: a peak memory set before the evaluation (*), a
+    recall of an ensemble whose training the time guard cut short (†)."""
+    mark = "*" if key == "peak_memory_mb" and _memory_from_earlier_work(job) else ""
+    mark += "†" if key == "recall_5cm_5deg" and _stopped_by_guard(job) else ""
+    return _fmt((job.metrics or {}).get(key), scale) + mark
+
+
+def _stopped_by_guard(job: Job) -> bool:
+    return bool((job.metrics or {}).get("members_stopped_by_max_time"))
 
 
 def _memory_from_earlier_work(job: Job) -> bool:

@@ -8,6 +8,10 @@ nothing else (not the member index, logger or solver). So
   each its own ``member_<k>/``, and whichever job finds every member finished runs the evaluation;
 - a rerun of the same config skips finished members and resumes an interrupted one from its ``last.ckpt``.
 
+``trainer.max_time`` is a guard, not part of the key: a member it stopped is recorded as such in its ``done.json``
+(``stopped_by_max_time``, ``epochs``) and is reused while the guard stays the same; a rerun with a larger guard (or
+none) resumes it from ``last.ckpt`` and trains the remaining epochs.
+
 ``ensemble.json`` in that folder lists the members (landmark ids, checkpoint), ``config.yaml`` the resolved config.
 """
 
@@ -16,6 +20,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+from datetime import timedelta
 from pathlib import Path
 
 import lightning as L
@@ -35,8 +40,9 @@ BEST_CKPT = "best.ckpt"
 
 def ensemble_key(cfg: DictConfig, prepared: PreparedScene) -> dict:
     """Everything that changes the trained networks (see the module docstring)."""
+    # not max_time: a guard that stopped a member is recorded in its done.json (see the module docstring)
     trainer = {k: v for k, v in _plain(cfg.trainer).items()
-               if k in ("max_epochs", "max_steps", "max_time", "limit_train_batches", "precision")}
+               if k in ("max_epochs", "max_steps", "limit_train_batches", "precision")}
     return {"scene": {"name": cfg.scene.name, "kind": cfg.scene.kind, "downsample": cfg.scene.image_downsample,
                       "landmarks": prepared.landmarks_path.name},
             "visibility": {"source": cfg.visibility.source, "params": _plain(cfg.visibility.params),
@@ -92,7 +98,7 @@ def _netrc_has_wandb() -> bool:
 def train_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarray, member: int,
                  landmark_ids: np.ndarray, out_dir: Path, run_dir: Path) -> Path:
     """Train (or resume, or skip if finished) one member; returns its best checkpoint."""
-    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, Timer
 
     from sldstar.data.datamodule import LandmarkDataModule
     from sldstar.models.lightning_module import LandmarkDetectorModule
@@ -100,9 +106,19 @@ def train_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarra
     member_dir = out_dir / f"member_{member}"
     best = member_dir / BEST_CKPT
     done = member_dir / "done.json"
+    max_time = _plain(cfg.trainer).get("max_time")
     if done.exists() and best.exists() and cfg.resume:
-        log.info("member %d already trained: %s", member, best)
-        return best
+        record = json.loads(done.read_text())
+        if not record.get("stopped_by_max_time"):
+            log.info("member %d already trained: %s", member, best)
+            return best
+        if not _guard_raised(record.get("max_time"), max_time):
+            log.warning("member %d was stopped by trainer.max_time=%s after %s epochs; reused as it is (raise "
+                        "trainer.max_time to train the remaining epochs): %s", member, record.get("max_time"),
+                        record.get("epochs"), best)
+            return best
+        log.info("member %d: stopped by trainer.max_time=%s after %s epochs; resuming with max_time=%s",
+                 member, record.get("max_time"), record.get("epochs"), max_time)
     landmarks = prepared.landmarks
     dm_args = _plain(cfg.data)
     datamodule = LandmarkDataModule(
@@ -121,13 +137,22 @@ def train_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarra
     if datamodule.channels_last:  # the batches arrive channels-last (build_batch); the weights must match
         module = module.to(memory_format=torch.channels_last)
     checkpoint = ModelCheckpoint(dirpath=member_dir, filename="best", monitor="val/median_angular_error_deg",
-                                 mode="min", save_last=True, save_top_k=1, auto_insert_metric_name=False)
+                                 mode="min", save_top_k=1, auto_insert_metric_name=False)
+    # A second checkpoint of the newest epoch to resume from. Not save_last=True: Lightning writes that one only
+    # in the epochs that improve the monitored metric, so a resume would repeat every epoch since the best one.
+    latest = ModelCheckpoint(dirpath=member_dir, filename="last", save_top_k=1, every_n_epochs=1,
+                             enable_version_counter=False)
     group = out_dir.name
     logger = make_logger(cfg, run_dir, group=group, name=f"{group}-m{member}")
-    callbacks = [checkpoint]
+    callbacks = [checkpoint, latest]
     if logger:
         callbacks.append(LearningRateMonitor(logging_interval="epoch"))
     trainer_args = _plain(cfg.trainer)
+    # The guard checks the time at epoch ends only (Lightning's own max_time checks after every step): a member it
+    # stops has whole epochs, so a resume continues exactly where it stopped.
+    timer = Timer(duration=trainer_args.pop("max_time"), interval="epoch") if trainer_args.get("max_time") else None
+    if timer is not None:
+        callbacks.append(timer)
     trainer_args["precision"] = resolve_precision(trainer_args.get("precision", "32-true"),
                                                   trainer_args.get("accelerator", "auto"))
     log.info("member %d: precision %s", member, trainer_args["precision"])
@@ -136,12 +161,44 @@ def train_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarra
     trainer.fit(module, datamodule=datamodule, ckpt_path=str(last) if (last.exists() and cfg.resume) else None)
     if not best.exists():  # e.g. fast_dev_run: no checkpoint callback runs; keep the weights anyway
         trainer.save_checkpoint(best)
-    atomic_write_text(done, json.dumps({"best": str(best), "best_score": _score(checkpoint)}))
+    stopped_by_time = bool(timer is not None and timer.time_remaining() <= 0 and not _reached_the_end(trainer))
+    if stopped_by_time:
+        log.warning("member %d: trainer.max_time=%s stopped training after %d of %s epochs", member, max_time,
+                    trainer.current_epoch, cfg.trainer.get("max_epochs"))
+    atomic_write_text(done, json.dumps({"best": str(best), "best_score": _score(checkpoint),
+                                        "epochs": int(trainer.current_epoch), "max_time": max_time,
+                                        "stopped_by_max_time": stopped_by_time}))
     if logger and hasattr(logger, "experiment") and cfg.logger.kind == "wandb":
         import wandb
 
         wandb.finish()
     return best
+
+
+def _reached_the_end(trainer) -> bool:
+    """Whether training ran to max_epochs (or max_steps), i.e. was not cut short."""
+    if trainer.max_steps is not None and trainer.max_steps > 0 and trainer.global_step >= trainer.max_steps:
+        return True
+    return trainer.max_epochs is not None and trainer.max_epochs > 0 and trainer.current_epoch >= trainer.max_epochs
+
+
+def _guard_raised(old, new) -> bool:
+    """Whether the time guard ``new`` allows more training than ``old`` (trainer.max_time values: None, a
+    "DD:HH:MM:SS" string or a dict of timedelta fields, as Lightning takes them)."""
+    if new is None:
+        return True
+    if old is None:
+        return False
+    return _guard_seconds(new) > _guard_seconds(old)
+
+
+def _guard_seconds(guard) -> float:
+    if isinstance(guard, str):
+        fields = guard.split(":")
+        if len(fields) != 4:
+            raise ValueError(f"trainer.max_time={guard!r}: expected 'DD:HH:MM:SS'")
+        return sum(int(x) * f for x, f in zip(fields, (86400, 3600, 60, 1), strict=True))
+    return timedelta(**dict(guard)).total_seconds()
 
 
 def _score(checkpoint) -> float | None:
