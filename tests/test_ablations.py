@@ -51,6 +51,8 @@ def test_preset_jobs(name):
         if key == "architecture":
             assert job.model.architecture == value and job.backbone.name == (
                 "resnet18" if value == "sld" else "tf_efficientnet_lite0")
+            # equal landmarks in one network: the paper's 300 x 1, and 60 x 1 (scaled by 5) for the quick variant
+            assert job.ensemble.name == ("300x1" if paper else "60x1")
 
 
 def test_paper_experiment_is_the_paper_setup():
