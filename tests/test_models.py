@@ -473,3 +473,14 @@ def test_pretrained_flag_is_kept_in_config():
     model = SLDStar(num_landmarks=2, pretrained=False)
     assert model.config["pretrained"] is False and model.config["stride_mode"] == "surgery"
     assert math.isclose(count_parameters(model) * 4 / 2**20, (2_958_848 + 922_560 + 321 * 2) * 4 / 2**20)
+
+
+@pytest.mark.parametrize(("architecture", "kwargs", "stride"), [
+    ("sldstar", {}, 8), ("sldstar", {"output_stride": 4}, 4), ("sld", {}, 2), ("sld", {"upsample": False}, 4)])
+def test_heatmap_stride_without_building_matches_the_network(architecture, kwargs, stride):
+    from sldstar.models.detectors import heatmap_stride
+
+    net = build_detector(architecture, num_landmarks=2, **kwargs)
+    assert heatmap_stride(architecture, num_landmarks=2, **kwargs) == net.output_stride == stride
+    with torch.no_grad():
+        assert net(torch.rand(1, 3, 64, 64)).shape[-1] == 64 // stride

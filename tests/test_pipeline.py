@@ -234,3 +234,16 @@ def test_guard_comparison():
     assert _guard_raised({"minutes": 32}, {"hours": 1})
     with pytest.raises(ValueError, match="DD:HH:MM:SS"):
         _guard_raised("32:00", "00:01:00:00")
+
+
+def test_sld_baseline_trains_and_localizes(tiny_overrides, tiny_prepared, tmp_path, monkeypatch):
+    """The SLD baseline returns heatmaps at 1/2 (its 1/4 maps upsampled): the training targets must match."""
+    from sldstar.pipelines.train import run
+
+    monkeypatch.chdir(tmp_path)
+    cfg = compose_config("train", [*tiny_overrides, f"paths.models_dir={tmp_path / 'models'}", "architecture=sld",
+                                   "ensemble=20x1", "trainer=debug", "data.patch_size=32", "data.batch_size=2",
+                                   "data.num_workers=0", "data.val_max_images=1", "scene.image_downsample=1"])
+    recall = run(cfg)
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["recall_5cm_5deg"] == recall and metrics["num_landmarks"] == 20

@@ -147,7 +147,12 @@ class SLDStar(_Detector):
         self.normalize = InputNormalization(normalize_input, self.backbone.pretrained_cfg)
         self.head = DilatedHead(self.backbone.out_channels, branch_channels, dilations)
         self.output = HeatmapOutput(self.head.out_channels, self.num_landmarks, output_activation)
-        self.output_stride = self.backbone.output_stride
+        self.output_stride = self.heatmap_stride(self.backbone.output_stride)
+
+    @staticmethod
+    def heatmap_stride(output_stride: int = 8, **_) -> int:
+        """Stride of the returned heatmaps for these constructor arguments: the backbone's (no upsampling)."""
+        return int(output_stride)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         _check_images(images)
@@ -223,7 +228,7 @@ class SLD(_Detector):
         self.feature_stride = self.backbone.output_stride
         if upsample and self.feature_stride % 2:
             raise ModelConfigError(f"SLD upsampling needs an even feature stride, got {self.feature_stride}")
-        self.output_stride = self.feature_stride // 2 if upsample else self.feature_stride
+        self.output_stride = self.heatmap_stride(self.feature_stride, upsample)
         # With a sigmoid output each returned map gets a per-landmark bias starting at the prior (the official
         # upsampling conv has no bias of its own); the upsampler still reads the raw low-resolution maps.
         self.output_activation = output_activation
@@ -234,6 +239,11 @@ class SLD(_Detector):
         if self.output_activation == "sigmoid":
             return sigmoid_heatmaps(heatmaps + self.output_bias)
         return heatmaps
+
+    @staticmethod
+    def heatmap_stride(output_stride: int = 4, upsample: bool = True, **_) -> int:
+        """Stride of the returned heatmaps for these constructor arguments: half the backbone's with upsampling."""
+        return int(output_stride) // 2 if upsample else int(output_stride)
 
     def forward_multiscale(self, images: torch.Tensor) -> dict[int, torch.Tensor]:
         """{stride: heatmaps}: the low-res maps at ``feature_stride`` and, with upsampling, the final ones."""
@@ -272,6 +282,14 @@ def build_detector(architecture: str = "sldstar", **kwargs) -> SLDStar | SLD:
     if missing:
         raise ModelConfigError(f"{architecture}: missing required argument(s) {missing}")
     return cls(**kwargs)
+
+
+def heatmap_stride(architecture: str = "sldstar", **kwargs) -> int:
+    """Stride (input pixels per heatmap cell) of the heatmaps ``build_detector(architecture, **kwargs)`` returns,
+    without building it: the stride the training targets must have (SLD* 8; SLD 2, its 1/4 maps upsampled)."""
+    if architecture not in DETECTORS:
+        raise ModelConfigError(f"unknown detector architecture {architecture!r}; expected one of {sorted(DETECTORS)}")
+    return DETECTORS[architecture].heatmap_stride(**kwargs)
 
 
 def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:

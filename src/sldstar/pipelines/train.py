@@ -101,6 +101,7 @@ def train_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarra
     from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, Timer
 
     from sldstar.data.datamodule import LandmarkDataModule
+    from sldstar.models.detectors import heatmap_stride
     from sldstar.models.lightning_module import LandmarkDetectorModule
 
     member_dir = out_dir / f"member_{member}"
@@ -124,7 +125,7 @@ def train_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarra
     datamodule = LandmarkDataModule(
         scene_root=str(prepared.scene.root), scene_name=prepared.scene.name, landmark_ids=landmark_ids,
         landmarks_xyz=landmarks, visibility=visibility, image_downsample=cfg.scene.image_downsample,
-        output_stride=int(cfg.model.output_stride), cache_dir=cfg.paths.cache_dir, seed=cfg.seed + member,
+        output_stride=heatmap_stride(**model_kwargs(cfg)), cache_dir=cfg.paths.cache_dir, seed=cfg.seed + member,
         **dm_args)
     datamodule.setup("fit")
     module = LandmarkDetectorModule(
@@ -136,8 +137,11 @@ def train_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarra
                "landmarks": prepared.landmarks_path.name, "visibility": cfg.visibility.source, "member": member})
     if datamodule.channels_last:  # the batches arrive channels-last (build_batch); the weights must match
         module = module.to(memory_format=torch.channels_last)
+    # No version counter: the ensemble reads best.ckpt, and a stale file of that name (e.g. left before a folder
+    # was moved, when Lightning no longer recognises it as its own) must be replaced, not kept beside best-v1.ckpt.
     checkpoint = ModelCheckpoint(dirpath=member_dir, filename="best", monitor="val/median_angular_error_deg",
-                                 mode="min", save_top_k=1, auto_insert_metric_name=False)
+                                 mode="min", save_top_k=1, auto_insert_metric_name=False,
+                                 enable_version_counter=False)
     # A second checkpoint of the newest epoch to resume from. Not save_last=True: Lightning writes that one only
     # in the epochs that improve the monitored metric, so a resume would repeat every epoch since the best one.
     latest = ModelCheckpoint(dirpath=member_dir, filename="last", save_top_k=1, every_n_epochs=1,
