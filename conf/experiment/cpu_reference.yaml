@@ -9,6 +9,7 @@ optim:
   lr_step_epochs: 12         # halve the learning rate twice within the CPU budget (official: every 40 of 200)
 trainer:
   max_epochs: 30
-  # per member, a guard against a stalled machine, not a budget: 30 epochs take 24-35 min here (SLD* with 20 to 300
-  # landmarks), an SLD network about twice that. It is not in the ensemble key; done.json records a member it stopped.
-  max_time: "00:01:30:00"
+  # per member, a guard against a stalled machine, not a budget: 30 epochs take 24-35 min here for SLD* (20 to 300
+  # landmarks) and about 2 h for SLD (ResNet-18 at 1/4, 4.2 s a step against 0.85). Not in the ensemble key;
+  # done.json records a member it stopped, and a rerun with a larger guard trains it on.
+  max_time: "00:03:00:00"
