@@ -256,8 +256,9 @@ def plot_recall_vs_landmarks(jobs: list[Job], out: Path) -> Path | None:
     ax2 = ax.twinx()
     ax2.plot(n, a, "s--", c="tab:red", label="median angular error")
     ax2.plot(n, a100, "^:", c="tab:orange", label="same, first 100 landmarks")
-    ax2.set_ylabel("median angular error (°)")
-    fig.legend(loc="lower center", fontsize=7, ncol=3)
+    ax2.set_ylabel("median angular error of the detections (°)")
+    # above the axes: at the bottom the legend covered the x label
+    fig.legend(loc="upper center", bbox_to_anchor=(0.5, 1.06), fontsize=7, ncol=3)
     with atomic_path(out) as tmp:
         fig.savefig(tmp, bbox_inches="tight")
     plt.close(fig)
