@@ -4,6 +4,10 @@ defaults:
   - paths: default
   - scene: synthetic
   - visibility: mesh
+  # every source's own group config, for the sources computed beside the selected one (prepare.sources), so
+  # that a source's labels are the same whichever job computes them
+  - visibility@prepare.source_configs.mesh: mesh
+  - visibility@prepare.source_configs.sfm_depth: sfm_depth
   - backbone: tf_efficientnet_lite0
   - model: sldstar
   - partition: default

@@ -247,3 +247,16 @@ def test_sld_baseline_trains_and_localizes(tiny_overrides, tiny_prepared, tmp_pa
     recall = run(cfg)
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["recall_5cm_5deg"] == recall and metrics["num_landmarks"] == 20
+
+
+def test_a_source_has_the_same_labels_whichever_job_computes_it(tiny_prepared, tiny_overrides):
+    """A visibility=sfm job also computes the mesh and sfm_depth labels (for the label-quality report): with their
+    own groups' thresholds, so the report shows the very labels the visibility=mesh job trains on."""
+    from sldstar.pipelines.prepare import prepare_from_config
+
+    for source in ("sfm", "sfm_depth"):
+        other = prepare_from_config(compose_config("train", [*tiny_overrides, f"visibility={source}"]))
+        assert other.visibility_paths["mesh"] == tiny_prepared.visibility_paths["mesh"]
+    mesh_job = prepare_from_config(compose_config("train", tiny_overrides))
+    sfm_depth_job = prepare_from_config(compose_config("train", [*tiny_overrides, "visibility=sfm_depth"]))
+    assert mesh_job.visibility_paths["sfm_depth"] == sfm_depth_job.visibility_paths["sfm_depth"]

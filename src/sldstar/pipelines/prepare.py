@@ -370,7 +370,9 @@ def prepare_from_config(cfg: DictConfig) -> PreparedScene:
     if vis.source == "file":
         return released_labels(cfg.scene, vis)
     sources = list(dict.fromkeys([*cfg.prepare.sources, vis.source]))
-    params = {vis.source: _plain(vis.params)}
+    # the other sources with their own group's thresholds (not the code defaults), the selected one as configured
+    params = {s: _plain(c.params) for s, c in (cfg.prepare.get("source_configs") or {}).items()}
+    params[vis.source] = _plain(vis.params)
     return prepare_scene(cfg.scene, sources, params, label_quality=cfg.prepare.label_quality,
                          pictures=cfg.prepare.pictures)
 
