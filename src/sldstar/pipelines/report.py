@@ -130,8 +130,8 @@ def _with_training_record(metrics: dict) -> dict:
         return metrics
     members = json.loads((ensemble / "ensemble.json").read_text())["members"]
     cov = [m["train_image_coverage"] for m in members if "train_image_coverage" in m]
-    done = [ensemble / f"member_{m['member']}" / "done.json" for m in members]
-    stopped = [k for k, d in enumerate(done) if d.is_file() and json.loads(d.read_text()).get("stopped_by_max_time")]
+    done = {m["member"]: ensemble / f"member_{m['member']}" / "done.json" for m in members}
+    stopped = [k for k, d in done.items() if d.is_file() and json.loads(d.read_text()).get("stopped_by_max_time")]
     return {**metrics, **({"train_image_coverage_min": min(cov)} if cov else {}),
             "members_stopped_by_max_time": stopped}
 
