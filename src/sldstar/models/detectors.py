@@ -268,9 +268,7 @@ def build_detector(architecture: str = "sldstar", **kwargs) -> SLDStar | SLD:
     ``build_detector(**model.config)`` rebuilds the same network. Unknown architectures or arguments raise
     ModelConfigError naming the accepted ones.
     """
-    if architecture not in DETECTORS:
-        raise ModelConfigError(f"unknown detector architecture {architecture!r}; expected one of {sorted(DETECTORS)}")
-    cls = DETECTORS[architecture]
+    cls = _detector_class(architecture)
     parameters = inspect.signature(cls.__init__).parameters
     accepted = [name for name in parameters if name != "self"]
     unknown = sorted(set(kwargs) - set(accepted))
@@ -287,9 +285,13 @@ def build_detector(architecture: str = "sldstar", **kwargs) -> SLDStar | SLD:
 def heatmap_stride(architecture: str = "sldstar", **kwargs) -> int:
     """Stride (input pixels per heatmap cell) of the heatmaps ``build_detector(architecture, **kwargs)`` returns,
     without building it: the stride the training targets must have (SLD* 8; SLD 2, its 1/4 maps upsampled)."""
+    return _detector_class(architecture).heatmap_stride(**kwargs)
+
+
+def _detector_class(architecture: str) -> type[_Detector]:
     if architecture not in DETECTORS:
         raise ModelConfigError(f"unknown detector architecture {architecture!r}; expected one of {sorted(DETECTORS)}")
-    return DETECTORS[architecture].heatmap_stride(**kwargs)
+    return DETECTORS[architecture]
 
 
 def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:

@@ -20,7 +20,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-from datetime import timedelta
 from pathlib import Path
 
 import lightning as L
@@ -107,7 +106,8 @@ def train_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarra
     member_dir = out_dir / f"member_{member}"
     best = member_dir / BEST_CKPT
     done = member_dir / "done.json"
-    max_time = _plain(cfg.trainer).get("max_time")
+    trainer_args = _plain(cfg.trainer)
+    max_time = trainer_args.pop("max_time", None)  # enforced by our own Timer below, not by Trainer(max_time=)
     if done.exists() and best.exists() and cfg.resume:
         record = json.loads(done.read_text())
         if not record.get("stopped_by_max_time"):
@@ -151,10 +151,9 @@ def train_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarra
     callbacks = [checkpoint, latest]
     if logger:
         callbacks.append(LearningRateMonitor(logging_interval="epoch"))
-    trainer_args = _plain(cfg.trainer)
     # The guard checks the time at epoch ends only (Lightning's own max_time checks after every step): a member it
     # stops has whole epochs, so a resume continues exactly where it stopped.
-    timer = Timer(duration=trainer_args.pop("max_time"), interval="epoch") if trainer_args.get("max_time") else None
+    timer = Timer(duration=max_time, interval="epoch") if max_time else None
     if timer is not None:
         callbacks.append(timer)
     trainer_args["precision"] = resolve_precision(trainer_args.get("precision", "32-true"),
@@ -197,12 +196,14 @@ def _guard_raised(old, new) -> bool:
 
 
 def _guard_seconds(guard) -> float:
-    if isinstance(guard, str):
-        fields = guard.split(":")
-        if len(fields) != 4:
-            raise ValueError(f"trainer.max_time={guard!r}: expected 'DD:HH:MM:SS'")
-        return sum(int(x) * f for x, f in zip(fields, (86400, 3600, 60, 1), strict=True))
-    return timedelta(**dict(guard)).total_seconds()
+    """Seconds of a trainer.max_time value, parsed by Lightning's own Timer (the one that enforces it)."""
+    from lightning.fabric.utilities.exceptions import MisconfigurationException
+    from lightning.pytorch.callbacks import Timer
+
+    try:
+        return Timer(duration=guard).time_remaining()
+    except MisconfigurationException as e:
+        raise ValueError(f"trainer.max_time={guard!r}: {e}") from e
 
 
 def _score(checkpoint) -> float | None:
