@@ -226,6 +226,81 @@ def test_time_guard_is_recorded_and_a_larger_guard_resumes(tiny_prepared, tiny_o
     assert (last["epoch"], last["global_step"]) == (5, 12)
 
 
+def _tiny_training(tiny_overrides, models_dir, *extra):
+    return compose_config("train", [*tiny_overrides, f"paths.models_dir={models_dir}", "trainer=cpu",
+                                    "trainer.max_epochs=1", "trainer.limit_train_batches=2",
+                                    "trainer.enable_progress_bar=false", "data.patch_size=32", "data.batch_size=2",
+                                    "data.num_workers=0", "data.val_max_images=1", "scene.image_downsample=1",
+                                    "evaluate=false", *extra])
+
+
+def _weights(checkpoint):
+    import torch
+
+    return torch.load(checkpoint, map_location="cpu", weights_only=False)["state_dict"]
+
+
+def test_a_member_does_not_depend_on_what_was_trained_before_it(tiny_prepared, tiny_overrides, tmp_path,
+                                                                 monkeypatch):
+    """Member 1 trained after member 0 in one process is the network an ``ensemble.member=1`` job trains alone:
+    each member is seeded with seed + k before its network is built (what makes equal member keys one network)."""
+    import torch
+
+    from sldstar.pipelines.train import ensemble_dir, run
+
+    monkeypatch.chdir(tmp_path)
+    both = _tiny_training(tiny_overrides, tmp_path / "both", "ensemble=20x2")
+    run(both)
+    alone = _tiny_training(tiny_overrides, tmp_path / "alone", "ensemble=20x2", "ensemble.member=1")
+    run(alone)
+    after_member_0 = _weights(ensemble_dir(both, tiny_prepared) / "member_1" / "best.ckpt")
+    trained_alone = _weights(ensemble_dir(alone, tiny_prepared) / "member_1" / "best.ckpt")
+    assert after_member_0.keys() == trained_alone.keys()
+    for name, value in after_member_0.items():
+        torch.testing.assert_close(value, trained_alone[name], msg=name)
+
+
+def test_a_finished_member_with_an_equal_key_is_copied_not_trained(tiny_prepared, tiny_overrides, tmp_path,
+                                                                   monkeypatch):
+    """The default partition's contiguous blocks: 20x3 shares members 0 and 1 with 20x2 and trains only member 2;
+    20x1 is 20x2's member 0. A random partition's parts are other landmarks: nothing is copied."""
+    import torch
+
+    from sldstar.pipelines.train import ensemble_dir, member_key, run
+
+    monkeypatch.chdir(tmp_path)
+    models = tmp_path / "models"
+    two = _tiny_training(tiny_overrides, models, "ensemble=20x2")
+    run(two)
+    source = ensemble_dir(two, tiny_prepared)
+    three = _tiny_training(tiny_overrides, models, "ensemble=20x3")
+    run(three)
+    target = ensemble_dir(three, tiny_prepared)
+    for k in (0, 1):
+        copy, original = target / f"member_{k}", source / f"member_{k}"
+        record = json.loads((copy / "done.json").read_text())
+        assert record["copied_from"] == str(original) and record["best"] == str(copy / "best.ckpt")
+        assert (copy / "best.ckpt").read_bytes() == (original / "best.ckpt").read_bytes()
+        assert not (copy / "last.ckpt").exists()  # nothing was trained there
+    trained = json.loads((target / "member_2" / "done.json").read_text())
+    assert "copied_from" not in trained and (target / "member_2" / "last.ckpt").exists()
+    one = _tiny_training(tiny_overrides, models, "ensemble=20x1")
+    run(one)
+    assert json.loads((ensemble_dir(one, tiny_prepared) / "member_0" / "done.json").read_text())["copied_from"] in (
+        str(source / "member_0"), str(target / "member_0"))
+
+    shuffled = _tiny_training(tiny_overrides, models, "ensemble=20x2", "partition=random")
+    run(shuffled)
+    for k in (0, 1):
+        assert "copied_from" not in json.loads((ensemble_dir(shuffled, tiny_prepared) / f"member_{k}" /
+                                                "done.json").read_text())
+    # the key is what decides: same landmarks and seed, other ensemble size and partition -> equal keys
+    ids = torch.arange(20).numpy()
+    assert member_key(two, tiny_prepared, ids, 0) == member_key(three, tiny_prepared, ids, 0)
+    assert member_key(two, tiny_prepared, ids, 0) != member_key(two, tiny_prepared, ids, 1)
+    assert member_key(two, tiny_prepared, ids, 0) != member_key(two, tiny_prepared, ids[::-1], 0)
+
+
 def test_guard_comparison():
     from sldstar.pipelines.train import _guard_raised
 

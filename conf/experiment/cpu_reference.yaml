@@ -10,6 +10,7 @@ optim:
 trainer:
   max_epochs: 30
   # per member, a guard against a stalled machine, not a budget: 30 epochs take 24-35 min here for SLD* (20 to 300
-  # landmarks) and about 2 h for SLD (ResNet-18 at 1/4, 4.2 s a step against 0.85). Not in the ensemble key;
-  # done.json records a member it stopped, and a rerun with a larger guard trains it on.
-  max_time: "00:03:00:00"
+  # landmarks) and about 2 h for SLD (ResNet-18 at 1/4, 4.2 s a step against 0.85), more while anything else
+  # shares the cores. Not in the ensemble key; done.json records a member it stopped, and a rerun with a larger
+  # guard trains it on.
+  max_time: "00:04:00:00"

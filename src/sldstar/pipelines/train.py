@@ -12,6 +12,14 @@ nothing else (not the member index, logger or solver). So
 (``stopped_by_max_time``, ``epochs``) and is reused while the guard stays the same; a rerun with a larger guard (or
 none) resumes it from ``last.ckpt`` and trains the remaining epochs.
 
+A member is a function of its own key (``member_key``: the ensemble key without the ensemble size and partition,
+plus the member's landmark ids and seed; every member is seeded with ``seed + k`` before its network is built, so
+it does not depend on what the process trained before). Members with equal keys are the same network, and a
+finished one is copied instead of trained again: the default partition cuts contiguous blocks of the saliency
+order, so member k of 25x6, 25x8 and 25x12 are one network, and so are the capacity sweep's 20x1 and member 0 of
+20x3. The ensemble grid of the paper's Table 2 trains 18 networks instead of 35. ``member.json`` in each member
+folder holds its key; a copied member's ``done.json`` names its source (``copied_from``).
+
 ``ensemble.json`` in that folder lists the members (landmark ids, checkpoint), ``config.yaml`` the resolved config.
 """
 
@@ -20,6 +28,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 from pathlib import Path
 
 import lightning as L
@@ -27,7 +36,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from sldstar.io_utils import atomic_write_text, config_hash
+from sldstar.io_utils import atomic_path, atomic_write_text, config_hash
 from sldstar.models.precision import resolve_precision
 from sldstar.pipelines.artifacts import plain_config as _plain
 from sldstar.pipelines.prepare import PreparedScene, prepare_from_config
@@ -35,6 +44,7 @@ from sldstar.pipelines.prepare import PreparedScene, prepare_from_config
 log = logging.getLogger(__name__)
 
 BEST_CKPT = "best.ckpt"
+MEMBER_RECORD = "member.json"  # a member folder's key (member_key) and its hash
 
 
 def ensemble_key(cfg: DictConfig, prepared: PreparedScene) -> dict:
@@ -51,6 +61,15 @@ def ensemble_key(cfg: DictConfig, prepared: PreparedScene) -> dict:
             # neither the number of workers nor the memory layout changes the weights
             "data": {k: v for k, v in _plain(cfg.data).items() if k not in ("num_workers", "channels_last")},
             "optim": _plain(cfg.optim), "trainer": trainer, "seed": cfg.seed}
+
+
+def member_key(cfg: DictConfig, prepared: PreparedScene, landmark_ids: np.ndarray, member: int) -> dict:
+    """Everything that changes one member's network: not the ensemble's size or partition, only which landmarks
+    (in heatmap-channel order) the member detects and its seed."""
+    key = ensemble_key(cfg, prepared)
+    del key["ensemble"], key["partition"]
+    key.update(landmark_ids=[int(i) for i in landmark_ids], seed=int(cfg.seed) + member)
+    return key
 
 
 def ensemble_dir(cfg: DictConfig, prepared: PreparedScene) -> Path:
@@ -108,6 +127,10 @@ def train_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarra
     done = member_dir / "done.json"
     trainer_args = _plain(cfg.trainer)
     max_time = trainer_args.pop("max_time", None)  # enforced by our own Timer below, not by Trainer(max_time=)
+    key = member_key(cfg, prepared, landmark_ids, member)
+    key_hash = config_hash(key)
+    if member_dir.exists():  # (a new member's folder is made by its checkpoints: Lightning warns on a full one)
+        _write_member_record(member_dir, key)
     if done.exists() and best.exists() and cfg.resume:
         record = json.loads(done.read_text())
         if not record.get("stopped_by_max_time"):
@@ -120,6 +143,13 @@ def train_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarra
             return best
         log.info("member %d: stopped by trainer.max_time=%s after %s epochs; resuming with max_time=%s",
                  member, record.get("max_time"), record.get("epochs"), max_time)
+    twin = find_trained_twin(out_dir, key_hash) if cfg.resume else None
+    if twin is not None:
+        log.info("member %d is the same network as %s (equal member key): copied, not trained", member, twin)
+        best = copy_member(twin, member_dir)
+        _write_member_record(member_dir, key)
+        return best
+    L.seed_everything(int(cfg.seed) + member, workers=True)  # the network's initial weights: see member_key
     landmarks = prepared.landmarks
     dm_args = _plain(cfg.data)
     datamodule = LandmarkDataModule(
@@ -168,6 +198,7 @@ def train_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarra
     if stopped_by_time:
         log.warning("member %d: trainer.max_time=%s stopped training after %d of %s epochs", member, max_time,
                     trainer.current_epoch, cfg.trainer.get("max_epochs"))
+    _write_member_record(member_dir, key)
     atomic_write_text(done, json.dumps({"best": str(best), "best_score": _score(checkpoint),
                                         "epochs": int(trainer.current_epoch), "max_time": max_time,
                                         "stopped_by_max_time": stopped_by_time}))
@@ -175,6 +206,36 @@ def train_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarra
         import wandb
 
         wandb.finish()
+    return best
+
+
+def _write_member_record(member_dir: Path, key: dict) -> None:
+    atomic_write_text(member_dir / MEMBER_RECORD, json.dumps({"hash": config_hash(key), "key": key}))
+
+
+def find_trained_twin(out_dir: Path, key_hash: str) -> Path | None:
+    """A member folder of another ensemble of the same scene with this member key that finished training (not one
+    a time guard stopped: that one resumes in its own ensemble)."""
+    for record in sorted(out_dir.parent.glob(f"*/member_*/{MEMBER_RECORD}")):
+        twin = record.parent
+        if twin.parent.resolve() == out_dir.resolve() or json.loads(record.read_text()).get("hash") != key_hash:
+            continue
+        done = twin / "done.json"
+        if done.exists() and (twin / BEST_CKPT).exists() and not json.loads(done.read_text()).get(
+                "stopped_by_max_time"):
+            return twin
+    return None
+
+
+def copy_member(twin: Path, member_dir: Path) -> Path:
+    """Copy a finished member (its best checkpoint and training record) into ``member_dir``; returns the copy's
+    best checkpoint. A copy, not a link: a retrain of either folder (``resume=false``) must not rewrite the other."""
+    best = member_dir / BEST_CKPT
+    with atomic_path(best) as tmp:
+        shutil.copyfile(twin / BEST_CKPT, tmp)
+    record = json.loads((twin / "done.json").read_text())
+    record.update(best=str(best), copied_from=str(twin))
+    atomic_write_text(member_dir / "done.json", json.dumps(record))
     return best
 
 
