@@ -193,19 +193,25 @@ def test_batched_inference_gives_the_same_poses(trained, tmp_path):
     np.testing.assert_allclose(seq[:, 5:], bat[:, 5:], atol=1e-3)  # and the same poses
 
 
+def _tiny_training(tiny_overrides, models_dir, *extra, epochs=1):
+    """A training config on the tiny scene: two steps of 2 patches of 32 px per epoch, no evaluation."""
+    return compose_config("train", [*tiny_overrides, f"paths.models_dir={models_dir}", "trainer=cpu",
+                                    f"trainer.max_epochs={epochs}", "trainer.limit_train_batches=2",
+                                    "trainer.enable_progress_bar=false", "data.patch_size=32", "data.batch_size=2",
+                                    "data.num_workers=0", "data.val_max_images=1", "scene.image_downsample=1",
+                                    "evaluate=false", *extra])
+
+
 def test_time_guard_is_recorded_and_a_larger_guard_resumes(tiny_prepared, tiny_overrides, tmp_path, monkeypatch):
     """trainer.max_time is not in the ensemble key: a member it stopped is marked in done.json, reused while the
     guard stays, and trained to its last epoch once the guard is lifted (same ensemble folder)."""
     from sldstar.pipelines.train import ensemble_dir, run
 
     monkeypatch.chdir(tmp_path)
-    base = [*tiny_overrides, f"paths.models_dir={tmp_path / 'models'}", "ensemble=20x1", "trainer=cpu",
-            "trainer.max_epochs=6", "trainer.limit_train_batches=2", "trainer.enable_progress_bar=false",
-            "data.patch_size=32", "data.batch_size=2", "data.num_workers=0", "data.val_max_images=1",
-            "scene.image_downsample=1", "evaluate=false"]
 
     def train(max_time):
-        cfg = compose_config("train", [*base, f"trainer.max_time={max_time}"])
+        cfg = _tiny_training(tiny_overrides, tmp_path / "models", "ensemble=20x1", f"trainer.max_time={max_time}",
+                             epochs=6)
         run(cfg)
         member = ensemble_dir(cfg, tiny_prepared) / "member_0"
         return member, json.loads((member / "done.json").read_text())
@@ -224,14 +230,6 @@ def test_time_guard_is_recorded_and_a_larger_guard_resumes(tiny_prepared, tiny_o
 
     last = torch.load(member / "last.ckpt", map_location="cpu", weights_only=False)
     assert (last["epoch"], last["global_step"]) == (5, 12)
-
-
-def _tiny_training(tiny_overrides, models_dir, *extra):
-    return compose_config("train", [*tiny_overrides, f"paths.models_dir={models_dir}", "trainer=cpu",
-                                    "trainer.max_epochs=1", "trainer.limit_train_batches=2",
-                                    "trainer.enable_progress_bar=false", "data.patch_size=32", "data.batch_size=2",
-                                    "data.num_workers=0", "data.val_max_images=1", "scene.image_downsample=1",
-                                    "evaluate=false", *extra])
 
 
 def _weights(checkpoint):
@@ -264,8 +262,6 @@ def test_a_finished_member_with_an_equal_key_is_copied_not_trained(tiny_prepared
                                                                    monkeypatch):
     """The default partition's contiguous blocks: 20x3 shares members 0 and 1 with 20x2 and trains only member 2;
     20x1 is 20x2's member 0. A random partition's parts are other landmarks: nothing is copied."""
-    import torch
-
     from sldstar.pipelines.train import ensemble_dir, member_key, run
 
     monkeypatch.chdir(tmp_path)
@@ -295,7 +291,7 @@ def test_a_finished_member_with_an_equal_key_is_copied_not_trained(tiny_prepared
         assert "copied_from" not in json.loads((ensemble_dir(shuffled, tiny_prepared) / f"member_{k}" /
                                                 "done.json").read_text())
     # the key is what decides: same landmarks and seed, other ensemble size and partition -> equal keys
-    ids = torch.arange(20).numpy()
+    ids = np.arange(20)
     assert member_key(two, tiny_prepared, ids, 0) == member_key(three, tiny_prepared, ids, 0)
     assert member_key(two, tiny_prepared, ids, 0) != member_key(two, tiny_prepared, ids, 1)
     assert member_key(two, tiny_prepared, ids, 0) != member_key(two, tiny_prepared, ids[::-1], 0)

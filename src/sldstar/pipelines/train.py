@@ -68,8 +68,13 @@ def member_key(cfg: DictConfig, prepared: PreparedScene, landmark_ids: np.ndarra
     (in heatmap-channel order) the member detects and its seed."""
     key = ensemble_key(cfg, prepared)
     del key["ensemble"], key["partition"]
-    key.update(landmark_ids=[int(i) for i in landmark_ids], seed=int(cfg.seed) + member)
+    key.update(landmark_ids=[int(i) for i in landmark_ids], seed=member_seed(cfg, member))
     return key
+
+
+def member_seed(cfg: DictConfig, member: int) -> int:
+    """The seed of member k (its initial weights and its patch sampling): seed + k."""
+    return int(cfg.seed) + member
 
 
 def ensemble_dir(cfg: DictConfig, prepared: PreparedScene) -> Path:
@@ -129,8 +134,9 @@ def train_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarra
     max_time = trainer_args.pop("max_time", None)  # enforced by our own Timer below, not by Trainer(max_time=)
     key = member_key(cfg, prepared, landmark_ids, member)
     key_hash = config_hash(key)
+    record_key = json.dumps({"hash": key_hash, "key": key})  # MEMBER_RECORD, written once the folder exists
     if member_dir.exists():  # (a new member's folder is made by its checkpoints: Lightning warns on a full one)
-        _write_member_record(member_dir, key)
+        atomic_write_text(member_dir / MEMBER_RECORD, record_key)
     if done.exists() and best.exists() and cfg.resume:
         record = json.loads(done.read_text())
         if not record.get("stopped_by_max_time"):
@@ -147,15 +153,16 @@ def train_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarra
     if twin is not None:
         log.info("member %d is the same network as %s (equal member key): copied, not trained", member, twin)
         best = copy_member(twin, member_dir)
-        _write_member_record(member_dir, key)
+        atomic_write_text(member_dir / MEMBER_RECORD, record_key)
         return best
-    L.seed_everything(int(cfg.seed) + member, workers=True)  # the network's initial weights: see member_key
+    seed = member_seed(cfg, member)
+    L.seed_everything(seed, workers=True)  # the network's initial weights: see member_key
     landmarks = prepared.landmarks
     dm_args = _plain(cfg.data)
     datamodule = LandmarkDataModule(
         scene_root=str(prepared.scene.root), scene_name=prepared.scene.name, landmark_ids=landmark_ids,
         landmarks_xyz=landmarks, visibility=visibility, image_downsample=cfg.scene.image_downsample,
-        output_stride=heatmap_stride(**model_kwargs(cfg)), cache_dir=cfg.paths.cache_dir, seed=cfg.seed + member,
+        output_stride=heatmap_stride(**model_kwargs(cfg)), cache_dir=cfg.paths.cache_dir, seed=seed,
         **dm_args)
     datamodule.setup("fit")
     module = LandmarkDetectorModule(
@@ -198,7 +205,7 @@ def train_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarra
     if stopped_by_time:
         log.warning("member %d: trainer.max_time=%s stopped training after %d of %s epochs", member, max_time,
                     trainer.current_epoch, cfg.trainer.get("max_epochs"))
-    _write_member_record(member_dir, key)
+    atomic_write_text(member_dir / MEMBER_RECORD, record_key)
     atomic_write_text(done, json.dumps({"best": str(best), "best_score": _score(checkpoint),
                                         "epochs": int(trainer.current_epoch), "max_time": max_time,
                                         "stopped_by_max_time": stopped_by_time}))
@@ -209,16 +216,13 @@ def train_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarra
     return best
 
 
-def _write_member_record(member_dir: Path, key: dict) -> None:
-    atomic_write_text(member_dir / MEMBER_RECORD, json.dumps({"hash": config_hash(key), "key": key}))
-
-
 def find_trained_twin(out_dir: Path, key_hash: str) -> Path | None:
     """A member folder of another ensemble of the same scene with this member key that finished training (not one
     a time guard stopped: that one resumes in its own ensemble)."""
+    own = out_dir.resolve()
     for record in sorted(out_dir.parent.glob(f"*/member_*/{MEMBER_RECORD}")):
         twin = record.parent
-        if twin.parent.resolve() == out_dir.resolve() or json.loads(record.read_text()).get("hash") != key_hash:
+        if twin.parent.resolve() == own or json.loads(record.read_text()).get("hash") != key_hash:
             continue
         done = twin / "done.json"
         if done.exists() and (twin / BEST_CKPT).exists() and not json.loads(done.read_text()).get(
