@@ -205,7 +205,8 @@ def _tiny_training(tiny_overrides, models_dir, *extra, epochs=1):
 def test_time_guard_is_recorded_and_a_larger_guard_resumes(tiny_prepared, tiny_overrides, tmp_path, monkeypatch):
     """trainer.max_time is not in the ensemble key: a member it stopped is marked in done.json, reused while the
     guard stays, and trained to its last epoch once the guard is lifted (same ensemble folder)."""
-    from sldstar.pipelines.train import ensemble_dir, run
+    from sldstar.pipelines.members import ensemble_dir
+    from sldstar.pipelines.train import run
 
     monkeypatch.chdir(tmp_path)
 
@@ -244,7 +245,8 @@ def test_a_member_does_not_depend_on_what_was_trained_before_it(tiny_prepared, t
     each member is seeded with seed + k before its network is built (what makes equal member keys one network)."""
     import torch
 
-    from sldstar.pipelines.train import ensemble_dir, run
+    from sldstar.pipelines.members import ensemble_dir
+    from sldstar.pipelines.train import run
 
     monkeypatch.chdir(tmp_path)
     both = _tiny_training(tiny_overrides, tmp_path / "both", "ensemble=20x2")
@@ -262,7 +264,8 @@ def test_a_finished_member_with_an_equal_key_is_copied_not_trained(tiny_prepared
                                                                    monkeypatch):
     """The default partition's contiguous blocks: 20x3 shares members 0 and 1 with 20x2 and trains only member 2;
     20x1 is 20x2's member 0. A random partition's parts are other landmarks: nothing is copied."""
-    from sldstar.pipelines.train import ensemble_dir, member_key, run
+    from sldstar.pipelines.members import ensemble_dir, member_key
+    from sldstar.pipelines.train import run
 
     monkeypatch.chdir(tmp_path)
     models = tmp_path / "models"
@@ -319,7 +322,7 @@ class _LockHolder:
 def _member_0_lock(cfg, prepared, models):
     from sldstar.io_utils import config_hash
     from sldstar.landmarks.partition import partition_landmarks
-    from sldstar.pipelines.train import member_key, member_lock
+    from sldstar.pipelines.members import member_key, member_lock
 
     first = partition_landmarks(prepared.landmarks[:40], 2, "default")[0]
     return member_lock(models / cfg.scene.name, config_hash(member_key(cfg, prepared, first, 0)))
@@ -334,7 +337,8 @@ def test_a_member_another_job_is_training_is_waited_for_then_copied(tiny_prepare
     import threading
     import time
 
-    from sldstar.pipelines.train import ensemble_dir, run
+    from sldstar.pipelines.members import ensemble_dir
+    from sldstar.pipelines.train import run
 
     monkeypatch.chdir(tmp_path)
     two = _tiny_training(tiny_overrides, tmp_path / "first", "ensemble=20x2")
@@ -366,8 +370,8 @@ def test_a_member_another_job_is_training_is_waited_for_then_copied(tiny_prepare
                 waiting.set()
 
     handler = _OnWait()
-    caplog.set_level("INFO", logger="sldstar.pipelines.train")
-    logging.getLogger("sldstar.pipelines.train").addHandler(handler)
+    caplog.set_level("INFO", logger="sldstar.pipelines.members")
+    logging.getLogger("sldstar.pipelines.members").addHandler(handler)
     twin = tmp_path / "second" / target.relative_to(tmp_path / "first")
 
     def finish_twin():
@@ -381,19 +385,19 @@ def test_a_member_another_job_is_training_is_waited_for_then_copied(tiny_prepare
         run(one)
     finally:
         watcher.join()
-        logging.getLogger("sldstar.pipelines.train").removeHandler(handler)
+        logging.getLogger("sldstar.pipelines.members").removeHandler(handler)
     copied = json.loads((ensemble_dir(one, tiny_prepared) / "member_0" / "done.json").read_text())
     assert waiting.is_set() and copied["copied_from"] == str(twin / "member_0")
 
 
 def test_guard_comparison():
-    from sldstar.pipelines.train import _guard_raised
+    from sldstar.pipelines.members import guard_raised
 
-    assert _guard_raised("00:00:32:00", "00:01:30:00") and not _guard_raised("00:01:30:00", "00:00:32:00")
-    assert _guard_raised("00:00:32:00", None) and not _guard_raised(None, "00:00:32:00")
-    assert _guard_raised({"minutes": 32}, {"hours": 1})
+    assert guard_raised("00:00:32:00", "00:01:30:00") and not guard_raised("00:01:30:00", "00:00:32:00")
+    assert guard_raised("00:00:32:00", None) and not guard_raised(None, "00:00:32:00")
+    assert guard_raised({"minutes": 32}, {"hours": 1})
     with pytest.raises(ValueError, match="DD:HH:MM:SS"):
-        _guard_raised("32:00", "00:01:00:00")
+        guard_raised("32:00", "00:01:00:00")
 
 
 def test_sld_baseline_trains_and_localizes(tiny_overrides, tiny_prepared, tmp_path, monkeypatch):

@@ -30,6 +30,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from sldstar.io_utils import atomic_path, atomic_write_text, config_hash
 from sldstar.pipelines.artifacts import fingerprint, plain_config
+from sldstar.pipelines.tracking import hydra_run_dir, make_logger
 
 log = logging.getLogger(__name__)
 
@@ -244,10 +245,8 @@ def find_ensemble_dir(run_dir) -> Path:
 
 
 def run(cfg: DictConfig) -> float:
-    from sldstar.pipelines.train import _hydra_run_dir, make_logger
-
     ensemble_dir = find_ensemble_dir(cfg.run_dir)
-    run_dir = Path(_hydra_run_dir())
+    run_dir = Path(hydra_run_dir())
     logger = make_logger(cfg, run_dir, group=ensemble_dir.name, name=f"{ensemble_dir.name}-localize",
                          job_type="localize")
     metrics = evaluate_ensemble(ensemble_dir, split=cfg.split, solver_cfg=cfg.solver, inference=cfg.inference,
