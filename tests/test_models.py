@@ -471,7 +471,7 @@ def test_pretrained_from_file_and_from_hf_cache(empty_weight_caches, monkeypatch
 
 def test_pretrained_flag_is_kept_in_config():
     model = SLDStar(num_landmarks=2, pretrained=False)
-    assert model.config["pretrained"] is False and model.config["stride_mode"] == "surgery"
+    assert model.config["pretrained"] == "none" and model.config["stride_mode"] == "surgery"
     assert math.isclose(count_parameters(model) * 4 / 2**20, (2_958_848 + 922_560 + 321 * 2) * 4 / 2**20)
 
 

@@ -4,5 +4,7 @@ architecture: sldstar
 output_stride: 8
 branch_channels: 80
 dilations: [1, 2, 3, 4]
-normalize_input: none   # the official code feeds [0, 1] images without mean/std normalisation
+# backbone: (x - mean) / std with the mean/std the backbone's weights were trained with (0.5 / 0.5 for the
+# ImageNet EfficientNet-Lite0); none: the official code's [0, 1] input (it feeds the TF weights unnormalised)
+normalize_input: backbone
 output_activation: none # none: the raw linear output is the heatmap (official); sigmoid: for loss=focal

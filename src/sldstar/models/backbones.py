@@ -44,9 +44,17 @@ import timm
 import torch
 from torch import nn
 
+from sldstar.models.errors import ModelConfigError, PretrainedWeightsUnavailableError, UnknownBackboneError
+from sldstar.models.pretrained import PACKAGED_WEIGHTS, load_packaged_weights, packaged_weights
+
 log = logging.getLogger(__name__)
 
 STRIDE_MODES = ("surgery", "surgery_late", "dilation")
+
+# Where a backbone's initial weights come from (``backbone.pretrained``): ``imagenet`` the ImageNet weights that an
+# installed package ships (sldstar.models.pretrained; no network), ``hub`` timm's own download (or the local
+# Hugging Face / torch hub cache), ``none`` a random initialisation.
+PRETRAINED_MODES = ("imagenet", "hub", "none")
 
 # The official SLD* code keeps the native strides of the network up to this reduction (its ``layer1``, spec 5.1)
 # and removes strides only after it.
@@ -58,18 +66,6 @@ _HUB_PROBE_TIMEOUT_S = 3.0
 
 # What _stride_of says about a stride it cannot read as one square 2-D factor (then surgery is not attempted).
 _UNKNOWN_STRIDE = -1
-
-
-class ModelConfigError(ValueError):
-    """A detector or backbone was asked for something it cannot be built with."""
-
-
-class UnknownBackboneError(ModelConfigError):
-    """The backbone name is not a timm model."""
-
-
-class PretrainedWeightsUnavailableError(ModelConfigError):
-    """Pretrained weights were asked for but could not be found locally nor fetched."""
 
 
 @dataclass(frozen=True)
@@ -140,13 +136,15 @@ def build_backbone(
     Args:
         name: any timm model name (optionally with a weight tag, ``"resnet18.a1_in1k"``) that supports
             ``features_only``.
-        pretrained: load timm's pretrained weights: ``pretrained_file`` if given, else the local Hugging Face /
-            torch hub cache, else a download (only if the host answers within a few seconds).
+        pretrained: ``"imagenet"`` (the packaged ImageNet weights, sldstar.models.pretrained: no network;
+            ``tf_efficientnet_lite0`` only), ``"hub"`` (timm's weights: ``pretrained_file`` if given, else the
+            local Hugging Face / torch hub cache, else a download if the host answers within a few seconds) or
+            ``"none"``. ``True`` / ``False`` mean ``"hub"`` / ``"none"`` (older configs and checkpoints).
         output_stride: stride of the returned features, a power of two not above the native stride.
         stride_mode: ``"surgery"`` (official SLD*), ``"surgery_late"`` or ``"dilation"`` (module docstring).
         in_chans: input channels (timm adapts pretrained first-layer weights when it is not 3).
         pretrained_file: a local weights file (.pth / .safetensors / .bin with timm's key names), used as
-            timm's ``pretrained_cfg_overlay=dict(file=...)``; implies ``pretrained``.
+            timm's ``pretrained_cfg_overlay=dict(file=...)``; implies ``pretrained="hub"``.
 
     Raises:
         UnknownBackboneError: ``name`` is not a timm model (the message lists close matches).
@@ -160,13 +158,17 @@ def build_backbone(
         raise ModelConfigError(f"output_stride must be a power of two >= 1, got {output_stride!r}")
     if not isinstance(in_chans, int) or in_chans < 1:
         raise ModelConfigError(f"in_chans must be a positive int, got {in_chans!r}")
-    pretrained = bool(pretrained) or pretrained_file is not None
-    overlay = _pretrained_overlay(name, pretrained_file) if pretrained else None
+    mode = pretrained_mode(pretrained, pretrained_file)
+    if mode == "imagenet":
+        packaged_weights(name)  # fails now, naming the backbones that have packaged weights
+        if in_chans != 3:
+            raise ModelConfigError(f"{name}: the packaged ImageNet weights take 3 input channels, not {in_chans}")
+    overlay = _pretrained_overlay(name, pretrained_file) if mode == "hub" else None
 
     if stride_mode == "dilation":
-        return _build_dilated(name, pretrained, overlay, output_stride, in_chans)
+        return _build_dilated(name, mode, overlay, output_stride, in_chans)
 
-    body = _create_features_model(name, pretrained, overlay, in_chans)
+    body = _create_features_model(name, mode, overlay, in_chans)
     native_stride = int(body.feature_info.reduction()[-1])
     out_channels = int(body.feature_info.channels()[-1])
     if output_stride > native_stride:
@@ -183,7 +185,7 @@ def build_backbone(
             f"only; falling back to stride_mode='dilation'",
             stacklevel=2,
         )
-        return _build_dilated(name, pretrained, overlay, output_stride, in_chans)
+        return _build_dilated(name, mode, overlay, output_stride, in_chans)
     chosen = _steps_to_remove(name, steps, native_stride, output_stride, late=(stride_mode == "surgery_late"))
     for step in chosen:
         for op_name in step.ops:
@@ -209,10 +211,26 @@ def _check_model_name(name: str) -> None:
         raise UnknownBackboneError(f"unknown timm backbone {name!r}; close matches: {hint}")
 
 
-def _create_features_model(name: str, pretrained: bool, overlay: dict | None, in_chans: int, **kwargs) -> nn.Module:
-    """timm.create_model(features_only, last level), turning download failures into one clear error."""
+def pretrained_mode(pretrained, pretrained_file=None) -> str:
+    """The ``PRETRAINED_MODES`` value of a ``pretrained`` argument (booleans of older configs: True = hub)."""
+    if pretrained_file is not None:
+        if pretrained not in (True, False, None, "hub"):
+            raise ModelConfigError(f"pretrained_file is a file of timm weights (pretrained='hub'), got "
+                                   f"pretrained={pretrained!r}")
+        return "hub"
+    if isinstance(pretrained, bool) or pretrained is None:
+        return "hub" if pretrained else "none"
+    if pretrained not in PRETRAINED_MODES:
+        raise ModelConfigError(f"backbone.pretrained must be one of {PRETRAINED_MODES}, got {pretrained!r}")
+    return pretrained
+
+
+def _create_features_model(name: str, mode: str, overlay: dict | None, in_chans: int, **kwargs) -> nn.Module:
+    """timm.create_model(features_only, last level) with the weights of ``mode`` (before any stride surgery),
+    turning download failures into one clear error."""
+    pretrained = mode == "hub"
     try:
-        return timm.create_model(
+        body = timm.create_model(
             name,
             pretrained=pretrained,
             pretrained_cfg_overlay=overlay,
@@ -226,15 +244,19 @@ def _create_features_model(name: str, pretrained: bool, overlay: dict | None, in
         if pretrained and _looks_like_fetch_error(err):
             raise PretrainedWeightsUnavailableError(_weights_help(name, f"loading failed: {err}")) from err
         raise
+    if mode == "imagenet":
+        weights = load_packaged_weights(body, name)
+        body.pretrained_cfg = {**dict(getattr(body, "pretrained_cfg", None) or {}), "mean": weights.mean,
+                               "std": weights.std, "source": weights.distribution}
+        log.info("%s: ImageNet weights of the package %s", name, weights.distribution)
+    return body
 
 
-def _build_dilated(
-    name: str, pretrained: bool, overlay: dict | None, output_stride: int, in_chans: int
-) -> FeatureBackbone:
+def _build_dilated(name: str, mode: str, overlay: dict | None, output_stride: int, in_chans: int) -> FeatureBackbone:
     # timm's default output_stride is 32; passing it to a model without the argument (ViTs) would fail.
     kwargs = {} if output_stride == 32 else {"output_stride": output_stride}
     try:
-        body = _create_features_model(name, pretrained, overlay, in_chans, **kwargs)
+        body = _create_features_model(name, mode, overlay, in_chans, **kwargs)
     except (TypeError, AssertionError, ValueError) as err:
         if isinstance(err, ModelConfigError):
             raise
@@ -365,9 +387,10 @@ def _weights_help(name: str, reason: str) -> str:
         )
     if url:
         where.append(f"download {url}")
-    where.append(
-        "then pass pretrained_file=<path> (timm's pretrained_cfg_overlay=dict(file=...)), or use pretrained=False"
-    )
+    where.append("then pass pretrained_file=<path> (timm's pretrained_cfg_overlay=dict(file=...))")
+    if name.split(".")[0] in PACKAGED_WEIGHTS:
+        where.append("or use backbone.pretrained=imagenet (the packaged ImageNet weights, no network)")
+    where.append("or backbone.pretrained=none")
     return f"could not get pretrained weights for timm model {name!r}: {reason}. To fix: " + "; ".join(where)
 
 

@@ -22,7 +22,7 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import nn
 
-from sldstar.models.backbones import FeatureBackbone, ModelConfigError, build_backbone
+from sldstar.models.backbones import FeatureBackbone, ModelConfigError, build_backbone, pretrained_mode
 from sldstar.models.heads import (
     SIGMOID_PRIOR_LOGIT,
     DilatedHead,
@@ -123,7 +123,7 @@ class SLDStar(_Detector):
         output_stride: int = 8,
         branch_channels: int = 80,
         dilations: Sequence[int] = (1, 2, 3, 4),
-        pretrained: bool = False,
+        pretrained: str | bool = "none",
         stride_mode: str = "surgery",
         normalize_input: str = "none",
         pretrained_file: str | None = None,
@@ -135,7 +135,7 @@ class SLDStar(_Detector):
         self._remember_config(
             dict(
                 num_landmarks=num_landmarks, backbone=backbone, output_stride=output_stride,
-                branch_channels=branch_channels, dilations=dilations, pretrained=bool(pretrained),
+                branch_channels=branch_channels, dilations=dilations, pretrained=pretrained_mode(pretrained, pretrained_file),
                 stride_mode=stride_mode, normalize_input=normalize_input, pretrained_file=pretrained_file,
                 output_activation=output_activation,
             )
@@ -187,7 +187,7 @@ class SLD(_Detector):
         dilations: Sequence[int] = (1, 2, 3, 4),
         upsample: bool = True,
         upsample_channels: int | None = None,
-        pretrained: bool = False,
+        pretrained: str | bool = "none",
         stride_mode: str = "surgery",
         normalize_input: str = "none",
         pretrained_file: str | None = None,
@@ -202,7 +202,7 @@ class SLD(_Detector):
             dict(
                 num_landmarks=num_landmarks, backbone=backbone, output_stride=output_stride,
                 feature_channels=feature_channels, branch_channels=branch_channels, dilations=dilations,
-                upsample=bool(upsample), upsample_channels=upsample_channels, pretrained=bool(pretrained),
+                upsample=bool(upsample), upsample_channels=upsample_channels, pretrained=pretrained_mode(pretrained, pretrained_file),
                 stride_mode=stride_mode, normalize_input=normalize_input, pretrained_file=pretrained_file,
                 output_activation=output_activation,
             )

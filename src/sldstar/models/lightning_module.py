@@ -20,6 +20,7 @@ import torch
 from sldstar.evaluation.metrics import detection_errors
 from sldstar.localization.detections import extract_detections
 from sldstar.models import build_detector
+from sldstar.models.backbones import pretrained_mode
 
 
 class LandmarkDetectorModule(L.LightningModule):
@@ -54,8 +55,9 @@ class LandmarkDetectorModule(L.LightningModule):
                              "(or use the loss=focal config group, which sets both)")
         # Pretrained weights are only an initialisation: a checkpoint carries the trained weights, so restoring it
         # must not try to fetch them again (offline machines).
-        saved_model = {**dict(model), "pretrained": False,
-                       "initialized_from_pretrained": bool(model.get("pretrained", False))}
+        initialized_from = pretrained_mode(model.get("pretrained", "none"), model.get("pretrained_file"))
+        saved_model = {**dict(model), "pretrained": "none", "pretrained_file": None,
+                       "initialized_from_pretrained": initialized_from}
         self.save_hyperparameters({"model": saved_model, "landmark_ids": landmark_ids, "landmarks_xyz": landmarks_xyz,
                                    "image_size": [int(s) for s in image_size], "optim": optim,
                                    "detection": detection, "scene": dict(scene or {})})
