@@ -28,6 +28,9 @@ task: train
 evaluate: true          # run the localization evaluation of the whole ensemble after training
 eval_split: test
 resume: true            # a member with a finished checkpoint is skipped, an interrupted one resumes from last.ckpt
+ensemble:                # its size (name, landmarks_per_member, num_members) comes from the ensemble group
+  member: null          # null: train every member in this job; k: train member k only (spread over a launcher)
+  inference: sequential # sequential (low memory) | batched (all members as one computation)
 prepare:
   sources: [mesh, sfm, sfm_depth]   # visibility sources prepare computes (train needs only visibility.source)
   label_quality: true               # synthetic scenes: precision/recall of each source vs the ground truth

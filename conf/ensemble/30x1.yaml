@@ -2,5 +2,3 @@
 name: 30x1
 landmarks_per_member: 30
 num_members: 1
-member: null          # null: train every member in this job; k: train member k only (spread over a launcher)
-inference: sequential # sequential (low memory) | batched (all members as one computation)
