@@ -49,9 +49,29 @@ def test_focal_loss_rewards_peaks_at_the_targets_and_ignores_masked_maps():
     assert focal.heatmap_loss(other, target, mask).item() == pytest.approx(losses[0])
 
 
+def test_quality_focal_loss_is_smallest_at_the_gaussian_target_itself():
+    """Its optimum is p = y at every cell (the focal loss's is not): the gradient vanishes at the target, and any
+    other heatmap, e.g. the target's peak cell alone, costs more. Masked maps do not count."""
+    target, mask = _targets()
+    loss = _module("quality_focal", "sigmoid")
+    at_target = target.clamp(1e-3, 1 - 1e-3).requires_grad_(True)
+    value = loss.heatmap_loss(at_target, target, mask)
+    (grad,) = torch.autograd.grad(value, at_target)
+    assert grad[mask].abs().max() < 1e-3
+    peak_cell_only = (target >= 1.0).float().clamp(1e-3, 1 - 1e-3)
+    blurred = torch.nn.functional.avg_pool2d(target, 3, 1, 1).clamp(1e-3, 1 - 1e-3)
+    for other in (peak_cell_only, blurred, torch.roll(at_target.detach(), shifts=1, dims=-1)):
+        assert loss.heatmap_loss(other, target, mask).item() > value.item() + 0.01
+    changed = at_target.detach().clone()
+    changed[1, 1] = 0.9  # the masked map
+    assert loss.heatmap_loss(changed, target, mask).item() == pytest.approx(value.item())
+
+
 def test_focal_loss_needs_the_sigmoid_output_and_unknown_losses_fail():
     with pytest.raises(ValueError, match="output_activation=sigmoid"):
         _module("focal", "none")
+    with pytest.raises(ValueError, match="output_activation=sigmoid"):
+        _module("quality_focal", "none")
     with pytest.raises(ValueError, match="optim.loss must be one of"):
         _module("l1")
 
@@ -87,3 +107,26 @@ def test_focal_loss_group_gives_a_sigmoid_detector_for_either_architecture(archi
     assert torch.all((heat > 0) & (heat < 1)) and heat.mean().item() < 0.1  # starts near the 1 % prior
     official = compose_config("train", ["loss=mse", f"architecture={architecture}"])
     assert official.optim.loss == "mse" and official.model.output_activation == "none"
+
+
+def test_validation_counts_every_detection_like_the_official_code(monkeypatch):
+    """A detection of a landmark that is out of view costs the checkpoint: its bearing error enters the median."""
+    module = _module("focal", "sigmoid")
+    module.hparams.detection.update(threshold=0.3, window=3, method="window")
+    K = torch.tensor([[50.0, 0.0, 32.0], [0.0, 50.0, 32.0], [0.0, 0.0, 1.0]]).expand(2, 3, 3)
+    cam = torch.tensor([[0.0, 0.0, 2.0], [3.0, 0.0, 1.0]]).expand(2, 2, 3)  # landmark 1 is out of view
+    uv = torch.tensor([[32.0, 32.0], [182.0, 32.0]]).expand(2, 2, 2)
+    heat = torch.zeros(2, 2, 8, 8)
+    heat[0, 0, 4, 4] = 0.9  # image 0: at landmark 0's projection (cell 4 = pixel 32) ...
+    heat[:, 1, 2, 6] = 0.9  # ... and in both images a false detection of landmark 1 inside the image
+    monkeypatch.setattr(module, "forward", lambda images: heat)
+    logged = {}
+    monkeypatch.setattr(module, "log_dict", lambda values, **_: logged.update(values))
+    batch = {"image": torch.zeros(2, 3, 64, 64), "visibility": torch.tensor([[1.0, 0.0], [1.0, 0.0]]),
+             "landmark_uv": uv, "landmarks_cam": cam, "K": K}
+    module.on_validation_epoch_start()
+    module.validation_step(batch, 0)
+    module.on_validation_epoch_end()
+    assert logged["val/num_detections"] == 3.0  # every detection counts
+    assert logged["val/median_angular_error_deg"] > 10.0  # the false ones' errors are in the median
+    assert logged["val/false_detection_rate"] == 1.0 and logged["val/detection_rate"] == 0.5

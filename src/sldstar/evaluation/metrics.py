@@ -32,6 +32,10 @@ median_pixel_err_px_first100   the same, restricted to landmark ids < 100 (paper
 median_angular_err_deg_first100  the same, restricted to landmark ids < 100 (paper Table 1)
 num_detections                 total number of detections
 detections_per_image           mean number of detections per evaluated image
+visible_share_of_detections    fraction of the detections whose landmark is truly visible in the image
+                               (unoccluded and in view; NaN when no visibility reference is given)
+median_pixel_err_visible_px    median pixel error over the detections of truly visible landmarks
+median_angular_err_visible_deg the same, angular
 =============================  ===========================================================================
 
 Medians over an empty set are NaN.
@@ -60,7 +64,8 @@ LOCALIZATION_METRIC_KEYS = tuple(name for name, _, _ in RECALL_THRESHOLDS) + (
     "median_rot_err_deg", "median_trans_err_cm", "num_images", "num_failures")
 DETECTION_METRIC_KEYS = (
     "median_pixel_err_px", "median_angular_err_deg", "median_pixel_err_px_first100",
-    "median_angular_err_deg_first100", "num_detections", "detections_per_image")
+    "median_angular_err_deg_first100", "num_detections", "detections_per_image", "visible_share_of_detections",
+    "median_pixel_err_visible_px", "median_angular_err_visible_deg")
 METRIC_KEYS = LOCALIZATION_METRIC_KEYS + DETECTION_METRIC_KEYS
 # Paper Table 1 reports the angular error of the first 100 landmarks separately.
 FIRST_LANDMARKS = 100
@@ -173,7 +178,7 @@ def detection_errors(uv_det_D2, landmark_uv_gt_D2, landmark_cam_D3, K) -> tuple[
 
 
 def detection_metrics(uv_det_D2, landmark_uv_gt_D2, landmark_cam_D3, K, landmark_ids_D,
-                      detections_per_image_n) -> dict:
+                      detections_per_image_n, truly_visible_D=None) -> dict:
     """Median detection errors overall and for landmark ids < 100 (paper Table 1), detections per image.
 
     Args:
@@ -182,6 +187,8 @@ def detection_metrics(uv_det_D2, landmark_uv_gt_D2, landmark_cam_D3, K, landmark
         landmark_ids_D (D,): global landmark id of each detection.
         detections_per_image_n (n,): number of detections of each evaluated image (zeros included); its
             sum must be D.
+        truly_visible_D (D,) bool, optional: whether each detection's landmark is truly visible in its image
+            (e.g. the exact visibility of a synthetic scene); the ``*_visible*`` keys are NaN without it.
 
     Returns:
         A dict with the keys ``DETECTION_METRIC_KEYS``.
@@ -195,6 +202,14 @@ def detection_metrics(uv_det_D2, landmark_uv_gt_D2, landmark_cam_D3, K, landmark
         raise MetricsInputError(f"detections_per_image must be a non-empty 1-D array of counts summing to "
                                 f"{len(pixel)} detections, got shape {counts.shape}, sum {counts.sum()}")
     first = ids < FIRST_LANDMARKS
+    if truly_visible_D is None:
+        share = visible_pixel = visible_angular = float("nan")
+    else:
+        visible = np.asarray(truly_visible_D, dtype=bool)
+        if visible.shape != pixel.shape:
+            raise MetricsInputError(f"truly_visible must have shape {pixel.shape}, got {visible.shape}")
+        share = float(visible.mean()) if len(visible) else float("nan")
+        visible_pixel, visible_angular = _median(pixel[visible]), _median(angular[visible])
     return {
         "median_pixel_err_px": _median(pixel),
         "median_angular_err_deg": _median(angular),
@@ -202,4 +217,7 @@ def detection_metrics(uv_det_D2, landmark_uv_gt_D2, landmark_cam_D3, K, landmark
         "median_angular_err_deg_first100": _median(angular[first]),
         "num_detections": len(pixel),
         "detections_per_image": float(counts.mean()),
+        "visible_share_of_detections": share,
+        "median_pixel_err_visible_px": visible_pixel,
+        "median_angular_err_visible_deg": visible_angular,
     }

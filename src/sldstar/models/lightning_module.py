@@ -32,7 +32,7 @@ class LandmarkDetectorModule(L.LightningModule):
         landmark_ids: (L,) global landmark ids, in channel order.
         landmarks_xyz: (L, 3) world coordinates of those landmarks in metres.
         image_size: (width, height) of the network input in pixels (e.g. 640 x 352).
-        optim: loss ('mse' | 'focal'), lr, betas, eps, weight_decay, lr_step_epochs, lr_gamma, min_lr,
+        optim: loss ('mse' | 'focal' | 'quality_focal'), lr, betas, eps, weight_decay, lr_step_epochs, lr_gamma, min_lr,
             loss_reduction ('sum' | 'mean', for mse),
             grad_spike_threshold (skip a step whose largest |gradient| exceeds it, after the first epoch).
         detection: threshold (on the raw peak v), window (cells), method ('window' | 'global_centroid').
@@ -50,9 +50,10 @@ class LandmarkDetectorModule(L.LightningModule):
         detection = {**DEFAULT_DETECTION, **(detection or {})}
         if optim["loss"] not in LOSSES:
             raise ValueError(f"optim.loss must be one of {LOSSES}, got {optim['loss']!r}")
-        if optim["loss"] == "focal" and model.get("output_activation", "none") != "sigmoid":
-            raise ValueError("optim.loss=focal needs heatmaps in (0, 1): set model.output_activation=sigmoid "
-                             "(or use the loss=focal config group, which sets both)")
+        if optim["loss"] in SIGMOID_LOSSES and model.get("output_activation", "none") != "sigmoid":
+            raise ValueError(f"optim.loss={optim['loss']} needs heatmaps in (0, 1): set "
+                             f"model.output_activation=sigmoid (or use the loss={optim['loss']} config group, which "
+                             "sets both)")
         # Pretrained weights are only an initialisation: a checkpoint carries the trained weights, so restoring it
         # must not try to fetch them again (offline machines).
         initialized_from = pretrained_mode(model.get("pretrained", "none"), model.get("pretrained_file"))
@@ -90,9 +91,19 @@ class LandmarkDetectorModule(L.LightningModule):
         the target peak cells (value exactly 1), negatives every other cell, down-weighted by (1 - target)^4 near
         a peak; normalised by the number of positives. Not official; it trains from scratch much faster because
         the few positive cells are not drowned by the thousands of empty maps (see README, "Training on a CPU").
+        ``quality_focal``: the quality focal loss of Generalized Focal Loss (Li et al., NeurIPS 2020) with the
+        Gaussian target as a soft label, ``|y - p|^beta * BCE(p, y)`` over every cell, normalised by the number of
+        peaks. Its optimum is p = y at every cell, so the output keeps the Gaussian's shape and the weighted mean
+        around the peak finds the sub-pixel position; focal's optimum is a blob centred on the peak CELL.
         """
         mask = mask_PL[..., None, None].float()
         pred, target = pred_PLhw.float(), target_PLhw.float()
+        if self.hparams.optim["loss"] == "quality_focal":
+            p = pred.clamp(FOCAL_EPS, 1.0 - FOCAL_EPS)
+            bce = -(target * p.log() + (1.0 - target) * (1.0 - p).log())
+            weight = (target - p).abs().pow(QUALITY_FOCAL_BETA)
+            peaks = ((target >= 1.0).float() * mask).sum()
+            return (weight * bce * mask).sum() / peaks.clamp(min=1.0)
         if self.hparams.optim["loss"] == "focal":
             p = pred.clamp(FOCAL_EPS, 1.0 - FOCAL_EPS)
             positive = (target >= 1.0).float() * mask
@@ -151,7 +162,9 @@ class LandmarkDetectorModule(L.LightningModule):
         uv, uv_gt = det.uv.cpu().numpy(), batch["landmark_uv"].cpu().numpy()
         cam, K = batch["landmarks_cam"].cpu().numpy(), batch["K"].cpu().numpy()
         for b in range(len(detected)):
-            use = detected[b] & (value[b] > 0)  # detections of landmarks inside the image
+            # every detection counts, as in the official validation: one of a landmark that is out of view or
+            # behind the camera has a large bearing error, so a checkpoint that fires on them is not chosen
+            use = detected[b]
             _, angular = detection_errors(uv[b][use], uv_gt[b][use], cam[b][use], K[b])
             self._val_errors.append(torch.from_numpy(angular))
         self._val_counts += torch.tensor([(value >= 1).sum(), (detected & (value >= 1)).sum(), (value == 0).sum(),
@@ -169,7 +182,9 @@ class LandmarkDetectorModule(L.LightningModule):
         }, prog_bar=True)
 
 
-LOSSES = ("mse", "focal")
+LOSSES = ("mse", "focal", "quality_focal")
+SIGMOID_LOSSES = ("focal", "quality_focal")  # losses on probabilities: they need the sigmoid output
+QUALITY_FOCAL_BETA = 2.0  # the modulating exponent of Generalized Focal Loss (its paper's default)
 FOCAL_EPS = 1e-4  # probabilities are clamped to [eps, 1 - eps] before the logs (as CenterNet)
 DEFAULT_OPTIM = {"loss": "mse", "lr": 1e-3, "betas": [0.9, 0.999], "eps": 1e-4, "weight_decay": 0.01,
                  "lr_step_epochs": 40, "lr_gamma": 0.5, "min_lr": 5e-5, "loss_reduction": "sum",

@@ -138,6 +138,7 @@ def evaluate_ensemble(ensemble_dir, split: str = "test", solver_cfg=None, infere
     from sldstar.localization.ensemble import Ensemble
     from sldstar.localization.solver import solve_pose
     from sldstar.scene.indoor6 import Indoor6Scene
+    from sldstar.visibility.quality import exact_visibility_of_frames
 
     ensemble_dir = Path(ensemble_dir)
     out_dir = Path(out_dir or ensemble_dir)
@@ -156,11 +157,12 @@ def evaluate_ensemble(ensemble_dir, split: str = "test", solver_cfg=None, infere
         torch.cuda.reset_peak_memory_stats()
     pred = predict(ensemble, ensemble_dir, scene, frame_ids, detection, inference, downsample, use_cache, progress)
     ids, xyz_all = ensemble.landmark_ids, ensemble.landmarks_xyz
+    truly_visible = exact_visibility_of_frames(scene, xyz_all, frame_ids)  # (N, n), or None without ground truth
     n = len(frame_ids)
     R_est, t_est = np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan)
     success = np.zeros(n, bool)
     num_det, num_inl, t_solve = np.zeros(n, int), np.zeros(n, int), np.zeros(n)
-    det_uv, det_gt_uv, det_cam, det_K, det_ids = [], [], [], [], []
+    det_uv, det_gt_uv, det_cam, det_K, det_ids, det_visible = [], [], [], [], [], []
     for row, j in enumerate(frame_ids):
         frame = scene.frames[j]
         mask = pred["detected"][row]
@@ -175,11 +177,16 @@ def evaluate_ensemble(ensemble_dir, split: str = "test", solver_cfg=None, infere
         gt_uv, _ = project(xyz, frame.R, frame.t, pred["K"][row])
         det_uv.append(uv), det_gt_uv.append(gt_uv), det_ids.append(ids[mask])
         det_cam.append(xyz @ frame.R.T + frame.t), det_K.append(np.repeat(pred["K"][row][None], len(uv), 0))
+        if truly_visible is not None:
+            det_visible.append(truly_visible[mask, row])
     R_gt, t_gt = scene.poses(frame_ids)
     rot_err, trans_err = pose_errors(R_est, t_est, R_gt, t_gt, success)
     metrics = localization_metrics(rot_err, trans_err)
     metrics.update(detection_metrics(np.concatenate(det_uv), np.concatenate(det_gt_uv), np.concatenate(det_cam),
-                                     np.concatenate(det_K), np.concatenate(det_ids), num_det))
+                                     np.concatenate(det_K), np.concatenate(det_ids), num_det,
+                                     np.concatenate(det_visible) if truly_visible is not None else None))
+    metrics["visible_landmarks_per_image"] = (float(truly_visible.sum(0).mean()) if truly_visible is not None
+                                              else float("nan"))
     peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     ckpt_mb = sum(p.stat().st_size for p in ensemble_dir.glob("member_*/best.ckpt")) / 2**20
     metrics.update({
@@ -211,11 +218,30 @@ def evaluate_ensemble(ensemble_dir, split: str = "test", solver_cfg=None, infere
         lines.append(f"{scene.image_names[j]} {int(success[row])} {rot_err[row]:.4f} {trans_err[row]:.4f} "
                      f"{num_det[row]} {num_inl[row]} " + " ".join(f"{v:.8f}" for v in (*q, *tt)))
     atomic_write_text(out_dir / "poses.txt", "\n".join(lines) + "\n")
+    if truly_visible is not None:
+        atomic_write_text(out_dir / "detections.txt", _detection_table(
+            [scene.image_names[j] for j in frame_ids], det_uv, det_gt_uv, det_visible, truly_visible))
     print(metrics_table(scene.name, metrics))
     if logger is not None:
         logger.log_metrics({f"{split}/{k}": v for k, v in metrics.items()
                             if isinstance(v, int | float) and not isinstance(v, bool)})
     return metrics
+
+
+DETECTIONS_HEADER = ("# image_name detections on_visible visible_landmarks median_pixel_err_visible_px  "
+                     "(on_visible: detections of truly visible landmarks; pixels of the network input)")
+
+
+def _detection_table(names, uv, uv_gt, on_visible, truly_visible_Nn) -> str:
+    """detections.txt: per image, how many detections, how many of them on truly visible landmarks, how many
+    landmarks are truly visible, and the median pixel error of the detections on visible ones."""
+    lines = [DETECTIONS_HEADER]
+    for row, name in enumerate(names):
+        visible = on_visible[row]
+        err = np.linalg.norm(uv[row][visible] - uv_gt[row][visible], axis=1)
+        median = float(np.median(err)) if len(err) else float("nan")
+        lines.append(f"{name} {len(visible)} {int(visible.sum())} {int(truly_visible_Nn[:, row].sum())} {median:.3f}")
+    return "\n".join(lines) + "\n"
 
 
 def metrics_table(scene_name: str, m: dict) -> str:

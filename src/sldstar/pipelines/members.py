@@ -50,6 +50,8 @@ BEST_CKPT = "best.ckpt"
 LAST_CKPT = "last.ckpt"
 DONE_RECORD = "done.json"  # a finished (or guard-stopped) member: best checkpoint, score, epochs, guard
 MEMBER_RECORD = "member.json"  # a member folder's key (member_key) and its hash
+# the solver keys that validation detects with (LandmarkDetectorModule's ``detection`` hyper-parameters)
+VALIDATION_DETECTION_KEYS = ("detection_threshold", "window", "detection_method")
 
 # fit(member_dir, record_key) -> best checkpoint: trains one member into its folder (sldstar.pipelines.train)
 FitMember = Callable[[Path, str], Path]
@@ -66,7 +68,9 @@ def ensemble_key(cfg: DictConfig, prepared: PreparedScene) -> dict:
             "ensemble": [cfg.ensemble.landmarks_per_member, cfg.ensemble.num_members],
             # neither the number of workers nor the memory layout changes the weights
             "data": {k: v for k, v in _plain(cfg.data).items() if k not in ("num_workers", "channels_last")},
-            "optim": _plain(cfg.optim), "trainer": trainer, "seed": cfg.seed}
+            "optim": _plain(cfg.optim), "trainer": trainer, "seed": cfg.seed,
+            # validation picks best.ckpt with these detection settings, so they change the kept network
+            "validation_detection": {k: cfg.solver[k] for k in VALIDATION_DETECTION_KEYS}}
 
 
 def member_key(cfg: DictConfig, prepared: PreparedScene, landmark_ids: np.ndarray, member: int) -> dict:

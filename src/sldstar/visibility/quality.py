@@ -107,6 +107,24 @@ def ground_truth_visibility(gt_mesh, landmarks_N3, K, R, t, width, height,
     return vis, offset
 
 
+def exact_visibility_of_frames(scene, landmarks_N3, frame_ids) -> np.ndarray | None:
+    """(N, n) bool: whether each landmark is truly visible in each of the given frames, by the exact mesh of a
+    synthetic scene (``data/ground_truth/<scene>/mesh.ply``); None for a scene without one (e.g. Indoor-6)."""
+    from sldstar.scene.synthetic import ground_truth_mesh_path
+    from sldstar.visibility.tsdf import read_mesh
+
+    path = ground_truth_mesh_path(scene.root, scene.name)
+    if not path.exists():
+        return None
+    frame_ids = np.asarray(frame_ids)
+    R, t = scene.poses(frame_ids)
+    frames = [scene.frames[i] for i in frame_ids]
+    vis, _ = ground_truth_visibility(read_mesh(path), np.asarray(landmarks_N3, np.float64),
+                                     scene.intrinsics_matrices(frame_ids), R, t,
+                                     np.array([f.width for f in frames]), np.array([f.height for f in frames]))
+    return vis
+
+
 def mesh_accuracy(mesh, gt_mesh) -> dict:
     """Distances (metres) from the vertices of a reconstructed mesh to the true surface: median, mean, 90 %."""
     import open3d as o3d
