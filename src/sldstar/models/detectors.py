@@ -135,8 +135,9 @@ class SLDStar(_Detector):
         self._remember_config(
             dict(
                 num_landmarks=num_landmarks, backbone=backbone, output_stride=output_stride,
-                branch_channels=branch_channels, dilations=dilations, pretrained=pretrained_mode(pretrained, pretrained_file),
-                stride_mode=stride_mode, normalize_input=normalize_input, pretrained_file=pretrained_file,
+                branch_channels=branch_channels, dilations=dilations,
+                pretrained=pretrained_mode(pretrained, pretrained_file), stride_mode=stride_mode,
+                normalize_input=normalize_input, pretrained_file=pretrained_file,
                 output_activation=output_activation,
             )
         )  # fmt: skip
@@ -202,8 +203,9 @@ class SLD(_Detector):
             dict(
                 num_landmarks=num_landmarks, backbone=backbone, output_stride=output_stride,
                 feature_channels=feature_channels, branch_channels=branch_channels, dilations=dilations,
-                upsample=bool(upsample), upsample_channels=upsample_channels, pretrained=pretrained_mode(pretrained, pretrained_file),
-                stride_mode=stride_mode, normalize_input=normalize_input, pretrained_file=pretrained_file,
+                upsample=bool(upsample), upsample_channels=upsample_channels,
+                pretrained=pretrained_mode(pretrained, pretrained_file), stride_mode=stride_mode,
+                normalize_input=normalize_input, pretrained_file=pretrained_file,
                 output_activation=output_activation,
             )
         )  # fmt: skip
