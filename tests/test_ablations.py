@@ -55,11 +55,38 @@ def test_preset_jobs(name):
             assert job.ensemble.name == ("300x1" if paper else "60x1")
 
 
-def test_paper_experiment_is_the_paper_setup():
+# Every constant of the official 3dv24 training recipe (microsoft/SceneLandmarkLocalization: run_training.py,
+# main.py, train.py's train_patches, dataloader/indoor6.py's Indoor6Patches, models/efficientnet_sld.py), as the
+# resolved key of experiment=indoor6_sldstar that carries it; docs/official_code.md describes each.
+OFFICIAL_RECIPE = {
+    "scene.kind": "indoor6", "scene.image_downsample": 2, "scene.num_landmarks": 1000,
+    "ensemble.landmarks_per_member": 125, "ensemble.num_members": 8, "partition.criterion": "default",
+    "backbone.name": "tf_efficientnet_lite0", "backbone.pretrained": "imagenet", "backbone.stride_mode": "surgery",
+    "model.architecture": "sldstar", "model.output_stride": 8, "model.branch_channels": 80,
+    "model.dilations": [1, 2, 3, 4], "model.normalize_input": "none", "model.output_activation": "none",
+    "optim.loss": "mse", "optim.loss_reduction": "sum", "optim.lr": 1e-3, "optim.betas": [0.9, 0.999],
+    "optim.eps": 1e-4, "optim.weight_decay": 0.01, "optim.lr_step_epochs": 40, "optim.lr_gamma": 0.5,
+    "optim.min_lr": 5e-5, "optim.grad_spike_threshold": 1e4,
+    "data.patch_size": 96, "data.positives": 4, "data.randoms": 4, "data.batch_size": 8, "data.augment": True,
+    "data.rotation_range": 0.1, "data.focal_range": [0.9, 1.1], "data.max_outside": 0.25, "data.photometric": True,
+    "data.sigma": None, "data.val_max_images": None,
+    "trainer.max_epochs": 200, "trainer.precision": "32-true",
+}
+
+
+def test_paper_experiment_is_the_official_recipe_in_every_constant():
+    from omegaconf import OmegaConf
+
     cfg = _compose(["experiment=indoor6_sldstar"])
-    assert (cfg.ensemble.landmarks_per_member, cfg.ensemble.num_members) == (125, 8)
-    assert cfg.scene.num_landmarks == 1000 and cfg.scene.image_downsample == 2
-    assert cfg.trainer.max_epochs == 200 and cfg.model.output_stride == 8 and cfg.optim.eps == 1e-4
+    resolved = {key: OmegaConf.to_container(OmegaConf.create({"v": OmegaConf.select(cfg, key)}))["v"]
+                for key in OFFICIAL_RECIPE}
+    assert resolved == OFFICIAL_RECIPE
+
+
+@pytest.mark.parametrize("experiment", ["quickstart", "cpu_reference", "indoor6_sldstar"])
+def test_every_experiment_starts_from_the_imagenet_weights(experiment):
+    cfg = _compose([f"experiment={experiment}"])
+    assert cfg.backbone.pretrained == "imagenet" and cfg.backbone.name == "tf_efficientnet_lite0"
 
 
 def test_unknown_option_is_a_clear_error():
