@@ -55,6 +55,23 @@ def test_window_recovers_subpixel_blob_positions():
     torch.testing.assert_close(det.uv, unit.uv * 8.0)
 
 
+def test_quadratic_recovers_a_peaked_sigmoid_response_where_the_window_mean_is_pulled_to_the_cell():
+    """A focal-trained head answers with a narrow peak over a background that is not zero: sigmoid of a logit
+    parabola (a Gaussian in odds) of sigma 0.7 cells above a floor of p = 0.12. The log-odds parabola's vertex is
+    the landmark; the window mean is pulled towards the centre of its window, the argmax cell."""
+    centres = [(23.37, 11.61), (60.62, 30.35), (5.29, 20.75), (40.5, 43.0)]  # the last one on the bottom border
+    logits = torch.stack([(torch.log(gaussian(x, y, sigma=0.7) + 1e-9) + 3.0).clamp(min=-2.0) for x, y in centres])
+    heat = torch.sigmoid(logits)[None].float()  # (1, 4, H, W), peaks about 0.95
+    quadratic = extract_detections(heat, output_stride=8, method="quadratic").uv[0] / 8.0
+    window = extract_detections(heat, output_stride=8, window=5).uv[0] / 8.0
+    for l, (x, y) in enumerate(centres[:3]):
+        assert abs(quadratic[l, 0] - x) < 0.02 and abs(quadratic[l, 1] - y) < 0.02
+        assert max(abs(window[l, 0] - x), abs(window[l, 1] - y)) > 0.05
+    # at the border the row is not fitted (no neighbour below): x is still sub-pixel, y stays on the argmax row
+    assert abs(quadratic[3, 0] - 40.5) < 0.02 and quadratic[3, 1] == 43.0
+    assert extract_detections(heat, output_stride=8, method="quadratic", threshold=0.99).detected.sum() == 0
+
+
 def test_window_picks_the_higher_blob_while_global_centroid_averages():
     high, low = (20.3, 15.7), (60.6, 28.2)
     heat = (gaussian(*high, peak=1.0) + gaussian(*low, peak=0.8))[None, None].float()

@@ -1,7 +1,8 @@
 # @package _global_
 # The paper's setup trained with the official 3dv24 recipe in every constant (SLD*, 1000 landmarks as 125 x 8,
 # 640x352 input, 200 epochs, float32, [0, 1] input, summed MSE, 4 + 4 patches of 96 px, 8 items a batch, AdamW 1e-3,
-# StepLR 40 x 0.5), from the ImageNet EfficientNet-Lite0 the official code starts from; for GPU users:
+# StepLR 40 x 0.5), from the ImageNet EfficientNet-Lite0 the official code starts from (the backbone group's
+# default: tf_efficientnet_lite0, pretrained imagenet, the official stride surgery); for GPU users:
 #   python src/train.py experiment=indoor6_sldstar scene.name=scene1 paths.data_dir=/path/to/data
 # tests/test_ablations.py lists every constant against the official value (docs/official_code.md).
 defaults:
@@ -12,10 +13,6 @@ defaults:
   - override /loss: mse
 scene:
   image_downsample: 2
-backbone:
-  name: tf_efficientnet_lite0
-  pretrained: imagenet
-  stride_mode: surgery
 model:
   normalize_input: none   # the official code feeds the TF weights [0, 1] images
 trainer:

@@ -11,6 +11,11 @@ Two sub-pixel methods (spec 7 "Detection and sub-pixel location", 9 "Sub-pixel s
   weighting. At the borders the patch is shrunk symmetrically per axis so it stays centred on the argmax
   (a patch cut off on one side only would pull the estimate towards the interior). A landmark is detected
   iff its raw peak v > threshold (paper: "prune v <= 0.3").
+- ``"quadratic"``: the vertex of a parabola through the argmax and its two neighbours, per axis, fitted to the
+  log-odds of the heatmap (the sigmoid heads' pre-activation; values are clamped into (0, 1) first). A
+  Gaussian-like peak is a parabola in log space, so this recovers the sub-cell position where a weighted mean is
+  pulled towards the argmax cell by a peaked response (focal-trained heads). Not in the paper; measured on the
+  val session (docs/cpu_training.md). Detected iff v > threshold, as ``"window"``.
 - ``"global_centroid"`` (the official 3dv24 code, for compatibility): ``h <- h * [h > thr]``, ``h <- h**2``,
   detected iff ``max(h) > thr`` (i.e. v > sqrt(0.3) = 0.548 for thr 0.3), position = weighted centroid over
   the WHOLE map with the official ``+1e-4`` in the denominator. Two blobs above the threshold are averaged
@@ -26,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-DETECTION_METHODS = ("window", "global_centroid")
+DETECTION_METHODS = ("window", "quadratic", "global_centroid")
 
 # Official 3dv24 centroid denominator guard (spec 7 step 4); kept only in the compat method.
 _OFFICIAL_CENTROID_EPS = 1e-4
@@ -120,6 +125,33 @@ def _window_centroid(heat_BLHW: torch.Tensor, window: int) -> tuple[torch.Tensor
     return peak, torch.stack([x, y], dim=-1)
 
 
+# log-odds are taken of values clamped into [eps, 1 - eps]: a sigmoid output in float32 saturates near 1e-7
+_LOGIT_EPS = 1e-6
+
+
+def _quadratic_peak(heat_BLHW: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Peak value (B, L) and sub-pixel cell position (B, L, 2) as (x, y): per axis the vertex of the parabola
+    through the log-odds at the argmax and its two neighbours (no shift on an axis where the argmax is at the
+    border or the three values are not concave)."""
+    B, L, H, W = heat_BLHW.shape
+    flat = heat_BLHW.reshape(B, L, H * W)
+    peak, argmax = flat.max(dim=-1)
+    row, col = argmax // W, argmax % W
+    p = heat_BLHW.clamp(_LOGIT_EPS, 1.0 - _LOGIT_EPS)
+    logit = (p / (1.0 - p)).log().reshape(B, L, H * W)
+
+    def vertex(centre: torch.Tensor, size: int, step: int) -> torch.Tensor:
+        inner = (centre > 0) & (centre < size - 1)
+        index = argmax[..., None] + step * torch.tensor([-1, 0, 1], device=argmax.device)
+        a, b, c = torch.gather(logit, 2, index.clamp(0, H * W - 1)).unbind(-1)
+        curvature = a - 2 * b + c
+        concave = inner & (curvature < 0)
+        shift = 0.5 * (a - c) / torch.where(concave, curvature, torch.full_like(curvature, -1.0))
+        return centre.to(logit.dtype) + torch.where(concave, shift.clamp(-0.5, 0.5), torch.zeros_like(shift))
+
+    return peak, torch.stack([vertex(col, W, 1), vertex(row, H, W)], dim=-1)
+
+
 def _official_global_centroid(heat_BLHW: torch.Tensor, threshold: float):
     """Official 3dv24 detection (spec 7 steps 1-4): peak v, detected flag and whole-map centroid (x, y)."""
     _, _, H, W = heat_BLHW.shape
@@ -150,14 +182,14 @@ def extract_detections(
         threshold: detection threshold on the raw peak v (``"window"``), or the official threshold on
             the zeroed-and-squared map (``"global_centroid"``, see the module docstring).
         window: side of the square patch in heatmap cells (odd), only for ``"window"``.
-        method: ``"window"`` (paper) or ``"global_centroid"`` (official 3dv24 code).
+        method: ``"window"`` (paper), ``"quadratic"`` or ``"global_centroid"`` (official 3dv24 code).
 
     Returns:
         :class:`Detections` with ``uv`` in input-image pixels, on the device of ``heatmaps``.
     """
     heat = _validate(heatmaps, output_stride, window, method)
-    if method == "window":
-        peak, cell_xy = _window_centroid(heat, int(window))
+    if method in ("window", "quadratic"):
+        peak, cell_xy = _window_centroid(heat, int(window)) if method == "window" else _quadratic_peak(heat)
         detected = peak > threshold
     else:
         peak, cell_xy, detected = _official_global_centroid(heat, threshold)
