@@ -111,7 +111,7 @@ def test_landmarks_round_trip_4_decimals(tmp_path):
 def test_landmarks_errors(tmp_path):
     p = tmp_path / "landmarks-3.txt"
     p.write_text("3\n0 1 2 3\n1 1 2 3\n")
-    with pytest.raises(SceneFormatError, match="header says 3 landmarks but only 2"):
+    with pytest.raises(SceneFormatError, match="count line says 3 landmarks but 2 landmark lines follow"):
         io6.read_landmarks(p)
     p.write_text("three\n")
     with pytest.raises(SceneFormatError, match="landmark count"):

@@ -32,7 +32,7 @@ def test_selection_config_change_gives_new_landmark_file(tiny_prepared, tiny_ove
     from sldstar.pipelines.prepare import landmark_stage
 
     cfg = compose_config("prepare", [*tiny_overrides[:2], "scene.selection.initial_radius=0.4"])
-    tag, path, _, _ = landmark_stage(tiny_prepared.scene, OmegaConf.to_container(cfg.scene, resolve=True))
+    tag, path, _ = landmark_stage(tiny_prepared.scene, OmegaConf.to_container(cfg.scene, resolve=True))
     assert path != tiny_prepared.landmarks_path and path.exists()
 
 

@@ -21,12 +21,11 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 from tqdm import tqdm
 
 from sldstar.geometry import resized_size, scale_intrinsics
 from sldstar.io_utils import atomic_path, atomic_write_text, config_hash
-from sldstar.scene.indoor6 import Frame, Indoor6Scene, SceneFormatError
+from sldstar.scene.indoor6 import Frame, Indoor6Scene, SceneFormatError, read_image
 
 try:  # POSIX advisory lock: parallel ensemble members on one machine build the cache once.
     import fcntl
@@ -56,21 +55,10 @@ def load_resized_image(path: str | Path, source_size: tuple[int, int], target_si
     """Decode an image and stretch it to ``target_size`` (W', H') with PIL BILINEAR, as the official loader.
 
     Returns uint8 (H', W', 3). ``source_size`` (W, H) is the size the intrinsics file states; a JPEG of
-    another size would silently break the intrinsics scaling, so it raises :class:`SceneFormatError`.
+    another size raises :class:`SceneFormatError`, as does any decoding error (see
+    :func:`sldstar.scene.indoor6.read_image`, the one image reader).
     """
-    path = Path(path)
-    try:
-        with Image.open(path) as img:
-            if img.size != tuple(source_size):
-                raise SceneFormatError(path, f"image is {img.size[0]}x{img.size[1]} but its intrinsics file "
-                                             f"says {source_size[0]}x{source_size[1]}")
-            rgb = img.convert("RGB")
-    except OSError as err:
-        raise SceneFormatError(path, f"cannot decode image: {err}") from err
-    if rgb.size != tuple(target_size):
-        # PIL's BILINEAR is an antialiasing filter when shrinking; OpenCV/torch bilinear differ (spec 1.3).
-        rgb = rgb.resize(tuple(target_size), resample=Image.BILINEAR)
-    return np.array(rgb, dtype=np.uint8)  # a writable copy (np.asarray of a PIL image is read-only)
+    return read_image(path, expected_size=source_size, resize_to=target_size)
 
 
 class ImageCache:

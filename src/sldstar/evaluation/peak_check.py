@@ -83,11 +83,11 @@ def check_checkpoint(checkpoint: str | Path, split: str = "train", max_images: i
 
     from sldstar.data.datamodule import FullImageDataset, evenly_spaced
     from sldstar.data.image_cache import load_or_build_image_cache
-    from sldstar.models.lightning_module import LandmarkDetectorModule
+    from sldstar.models.lightning_module import load_detector
     from sldstar.pipelines.prepare import prepare_from_config
 
     checkpoint = Path(checkpoint)
-    module = LandmarkDetectorModule.load_from_checkpoint(checkpoint, map_location="cpu")
+    module = load_detector(checkpoint)
     config = checkpoint.parent.parent / "config.yaml"
     if not config.exists():
         raise FileNotFoundError(f"{config}: expected the ensemble's config.yaml next to the member folder "

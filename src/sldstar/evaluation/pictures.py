@@ -70,6 +70,7 @@ def landmark_patches(scene, landmark_xyz: np.ndarray, visibility_rows: dict[str,
     from PIL import Image
 
     from sldstar.geometry import project
+    from sldstar.scene.indoor6 import read_image
 
     plt = _pyplot()
     rng = np.random.default_rng(seed)
@@ -88,9 +89,9 @@ def landmark_patches(scene, landmark_xyz: np.ndarray, visibility_rows: dict[str,
             frame = scene.frames[chosen[c]]
             uv, _ = project(landmark_xyz[None], frame.R, frame.t, frame.K)
             u, v = uv[0]
-            with Image.open(scene.image_path(frame.name)) as img:
-                half = patch // 2
-                crop = img.convert("RGB").crop((int(u) - half, int(v) - half, int(u) + half, int(v) + half))
+            half = patch // 2
+            img = Image.fromarray(read_image(scene.image_path(frame.name)))
+            crop = img.crop((int(u) - half, int(v) - half, int(u) + half, int(v) + half))
             ax.imshow(np.asarray(crop))
             ax.plot([half], [half], "s", mfc="none", mec="lime", ms=6)
             ax.set_title(f"s{frame.intrinsics.session}", fontsize=6)
@@ -103,32 +104,34 @@ def landmark_patches(scene, landmark_xyz: np.ndarray, visibility_rows: dict[str,
     return out_path
 
 
-def prepare_pictures(prepared) -> list[Path]:
-    """Both pictures for a prepared scene, under <scene>/reports/ (skipped when already there)."""
+def picture_paths(prepared) -> tuple[Path, Path]:
+    """Where the pictures of a prepared scene go: <scene>/reports/top_view-<N><tag>.png, landmark_patches-...png."""
+    reports = prepared.scene.scene_dir / "reports"
+    stem = f"{prepared.num_landmarks}{prepared.tag}"
+    return reports / f"top_view-{stem}.png", reports / f"landmark_patches-{stem}.png"
+
+
+def draw_pictures(prepared) -> list[Path]:
+    """Both pictures for a prepared scene (at :func:`picture_paths`); ``prepare`` runs this as a keyed stage."""
     from sldstar.scene.colmap import read_model
+    from sldstar.visibility.tsdf import read_mesh
 
     scene = prepared.scene
-    reports = scene.scene_dir / "reports"
-    stem = f"{prepared.num_landmarks}{prepared.tag}"
-    top, mosaic = reports / f"top_view-{stem}.png", reports / f"landmark_patches-{stem}.png"
+    top, mosaic = picture_paths(prepared)
     landmarks = prepared.landmarks
     train = scene.split_indices("train")
-    if not top.exists():
-        verts = None
-        if prepared.mesh_path is not None and Path(prepared.mesh_path).exists():
-            import open3d as o3d
-
-            verts = np.asarray(o3d.io.read_triangle_mesh(str(prepared.mesh_path)).vertices)
-        model = read_model(scene.colmap_dir())
-        R, t = scene.poses(train)
-        centers = -np.einsum("mji,mj->mi", R, t)
-        top_view(top, landmarks, model.xyz, verts, centers, title=f"{scene.name}: {len(landmarks)} landmarks")
-    if not mosaic.exists():
-        rows = {s: prepared.visibility(s) for s in prepared.visibility_paths}
-        # The landmark whose label sources disagree most is the most telling one to show.
-        counts = np.stack([r[:, train].sum(1) for r in rows.values()])
-        lm = int(np.argmax(counts.max(0) - counts.min(0))) if len(rows) > 1 else 0
-        landmark_patches(scene, landmarks[lm], {s: r[lm] for s, r in rows.items()}, train, mosaic,
-                         title=f"{scene.name}: landmark {lm}")
+    verts = None
+    if prepared.mesh_path is not None and Path(prepared.mesh_path).exists():
+        verts = np.asarray(read_mesh(prepared.mesh_path).vertices)
+    model = read_model(scene.colmap_dir())
+    R, t = scene.poses(train)
+    centers = -np.einsum("mji,mj->mi", R, t)
+    top_view(top, landmarks, model.xyz, verts, centers, title=f"{scene.name}: {len(landmarks)} landmarks")
+    rows = {s: prepared.visibility(s) for s in prepared.visibility_paths}
+    # The landmark whose label sources disagree most is the most telling one to show.
+    counts = np.stack([r[:, train].sum(1) for r in rows.values()])
+    lm = int(np.argmax(counts.max(0) - counts.min(0))) if len(rows) > 1 else 0
+    landmark_patches(scene, landmarks[lm], {s: r[lm] for s, r in rows.items()}, train, mosaic,
+                     title=f"{scene.name}: landmark {lm}")
     log.info("pictures: %s, %s", top, mosaic)
     return [top, mosaic]

@@ -61,7 +61,7 @@ class Ensemble:
 
     @classmethod
     def from_dir(cls, ensemble_dir: str | Path, device="cpu") -> Ensemble:
-        from sldstar.models.lightning_module import LandmarkDetectorModule
+        from sldstar.models.lightning_module import load_detector
 
         ensemble_dir = Path(ensemble_dir)
         manifest_path = ensemble_dir / "ensemble.json"
@@ -74,7 +74,7 @@ class Ensemble:
             ckpt = ensemble_dir / entry["checkpoint"]
             if not ckpt.is_file():
                 raise FileNotFoundError(f"{ckpt}: member {entry['member']} has no checkpoint (not trained yet?)")
-            members.append(LandmarkDetectorModule.load_from_checkpoint(ckpt, map_location="cpu"))
+            members.append(load_detector(ckpt))
         return cls(members, device)
 
     @property

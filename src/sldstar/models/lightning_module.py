@@ -13,11 +13,14 @@ the output stride and the detection settings.
 
 from __future__ import annotations
 
+import pickle
+
 import lightning as L
 import numpy as np
 import torch
 
 from sldstar.evaluation.metrics import detection_errors
+from sldstar.io_utils import ArtifactError, zip_problem
 from sldstar.localization.detections import extract_detections
 from sldstar.models import build_detector
 from sldstar.models.backbones import pretrained_mode
@@ -192,3 +195,15 @@ DEFAULT_OPTIM = {"loss": "mse", "lr": 1e-3, "betas": [0.9, 0.999], "eps": 1e-4, 
 DEFAULT_DETECTION = {"threshold": 0.3, "window": 17, "method": "window"}
 
 __all__ = ["LandmarkDetectorModule"]
+
+
+def load_detector(checkpoint, map_location="cpu") -> LandmarkDetectorModule:
+    """``LandmarkDetectorModule.load_from_checkpoint`` that names the file when it cannot be read.
+
+    A damaged file (truncated, overwritten: see :func:`sldstar.io_utils.zip_problem`) raises ArtifactError saying
+    so; so does any other failure to restore it (another version's hyper-parameters, a foreign checkpoint)."""
+    try:
+        return LandmarkDetectorModule.load_from_checkpoint(checkpoint, map_location=map_location)
+    except (RuntimeError, EOFError, OSError, ValueError, KeyError, pickle.UnpicklingError) as err:
+        problem = zip_problem(checkpoint)
+        raise ArtifactError(checkpoint, f"cannot load this checkpoint: {problem or err}") from err

@@ -11,9 +11,11 @@ Outputs in the output folder (the Hydra run dir):
   ``timed_images`` (the images the times are medians over: all, or RETIME_IMAGES for cached detections).
 - ``poses.txt``: one line per image, columns documented in its header and in the README.
 
-Detections are cached in ``<ensemble>/predictions/<split>-<hash>.npz``, keyed by the checkpoints (size and mtime),
-the images and the detection settings; a solver-only change (weight exponent, thresholds) re-solves from the cache,
-running the networks only on RETIME_IMAGES images to time them in this job.
+Detections are cached in ``<ensemble>/predictions/<hash>.npz``, keyed by the checkpoints' and the images' content
+(SHA-256, recorded in done.json and the scene's digest records), the frames' intrinsics and the detection settings;
+a solver-only change (weight exponent, thresholds) re-solves from the cache, running the networks only on
+RETIME_IMAGES images to time them in this job. A cache that cannot be read back, or does not hold the arrays this
+evaluation needs, is rebuilt with a warning naming it.
 """
 
 from __future__ import annotations
@@ -28,8 +30,9 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from sldstar.io_utils import atomic_path, atomic_write_text, config_hash
-from sldstar.pipelines.artifacts import fingerprint, plain_config
+from sldstar.io_utils import array_hash, atomic_path, atomic_write_text, config_hash, zip_problem
+from sldstar.pipelines.artifacts import DIGESTS_FILE, FileDigests, plain_config
+from sldstar.pipelines.members import checkpoint_digest
 from sldstar.pipelines.tracking import hydra_run_dir, make_logger
 
 log = logging.getLogger(__name__)
@@ -77,12 +80,16 @@ def predict(ensemble, ensemble_dir: Path, scene, frame_ids: np.ndarray, detectio
     whenever the cache was written (another process, maybe a busy machine), and a sweep's time axis must compare
     jobs measured under the same conditions."""
     ckpts = sorted(ensemble_dir.glob("member_*/best.ckpt"))
-    key = {"checkpoints": fingerprint(ckpts), "frames": [scene.image_names[i] for i in frame_ids],
+    digests = FileDigests(scene.scene_dir / DIGESTS_FILE)
+    frames = [scene.frames[i] for i in frame_ids]
+    key = {"checkpoints": [[p.parent.name, checkpoint_digest(p)] for p in ckpts],
+           "frames": [f.name for f in frames], "images": [digests.digest(scene.image_path(f.name)) for f in frames],
+           "intrinsics": array_hash(np.array([[f.width, f.height, *f.K.ravel()] for f in frames])),
            "detection": detection, "downsample": downsample, "scene": str(scene.scene_dir)}
+    digests.save()
     cache = ensemble_dir / "predictions" / f"{config_hash(key)}.npz"
-    if use_cache and cache.exists():
-        with np.load(cache) as z:
-            out = {k: z[k] for k in z.files}
+    out = _read_predictions(cache, len(frame_ids), len(ensemble.landmark_ids)) if use_cache else None
+    if out is not None:
         timed = _run_networks(ensemble, scene, frame_ids[:RETIME_IMAGES], detection, inference, downsample,
                               progress=False)
         out["time_network"], out["time_detection"] = timed["time_network"], timed["time_detection"]
@@ -93,6 +100,38 @@ def predict(ensemble, ensemble_dir: Path, scene, frame_ids: np.ndarray, detectio
         np.savez(tmp, **{k: v for k, v in out.items() if not k.startswith("time_")})
     out["cached"] = False
     return out
+
+
+PREDICTION_SHAPES = {"peak": ("n", "N"), "uv": ("n", "N", 2), "detected": ("n", "N"), "K": ("n", 3, 3)}
+
+
+def _read_predictions(cache: Path, n: int, N: int) -> dict | None:
+    """The cached detections of ``n`` frames x ``N`` landmarks, verified; None (with a warning naming the file and
+    what is wrong) when there is none or it cannot be used, so that it is rebuilt."""
+    if not cache.exists():
+        return None
+    problem = zip_problem(cache)
+    out = None
+    if problem is None:
+        try:
+            with np.load(cache) as z:
+                out = {k: z[k] for k in z.files}
+        except (OSError, ValueError, EOFError) as err:
+            problem = f"unreadable ({err})"
+    if out is not None:
+        sizes = {"n": n, "N": N}
+        for name, dims in PREDICTION_SHAPES.items():
+            expected = tuple(sizes.get(d, d) for d in dims)
+            if name not in out:
+                problem = f"has no array {name!r}"
+            elif out[name].shape != expected:
+                problem = f"array {name!r} has shape {out[name].shape}, expected {expected}"
+            if problem:
+                break
+    if problem is None:
+        return out
+    log.warning("%s: cached detections %s; rebuilt", cache, problem)
+    return None
 
 
 def _run_networks(ensemble, scene, frame_ids: np.ndarray, detection: dict, inference: str, downsample: int,

@@ -24,6 +24,13 @@ and the others train their other members first, then wait for it and copy it.
 
 ``ensemble.json`` in an ensemble folder lists the members (landmark ids, checkpoint), ``config.yaml`` the
 resolved config.
+
+The key fingerprints the content of what training reads (the landmark and label files, every camera, the images,
+the train/val split), not only their names. ``done.json`` records the size and SHA-256 of the best checkpoint it
+vouches for, and a member is reused only while its checkpoint still matches; an unreadable checkpoint is recovered
+(``repair_member``): a bad ``last.ckpt`` is replaced by ``best.ckpt`` (a resume continues from the best epoch), a
+bad ``best.ckpt`` is restored from ``last.ckpt`` when that holds the same epoch, and otherwise the member is trained
+again, each with a warning naming the file (docs/reliability.md).
 """
 
 from __future__ import annotations
@@ -36,11 +43,22 @@ from pathlib import Path
 
 import filelock
 import numpy as np
+import torch
 from lightning.fabric.utilities.exceptions import MisconfigurationException
 from lightning.pytorch.callbacks import Timer
 from omegaconf import DictConfig, OmegaConf
 
-from sldstar.io_utils import atomic_path, atomic_write_text, config_hash
+from sldstar.io_utils import (
+    ArtifactError,
+    atomic_path,
+    atomic_write_text,
+    config_hash,
+    file_record,
+    file_sha256,
+    file_stat,
+    matches_record,
+    zip_problem,
+)
 from sldstar.pipelines.artifacts import plain_config as _plain
 from sldstar.pipelines.prepare import PreparedScene
 
@@ -55,15 +73,24 @@ VALIDATION_DETECTION_KEYS = ("detection_threshold", "window", "detection_method"
 
 # fit(member_dir, record_key) -> best checkpoint: trains one member into its folder (sldstar.pipelines.train)
 FitMember = Callable[[Path, str], Path]
+
+
 def ensemble_key(cfg: DictConfig, prepared: PreparedScene) -> dict:
     """Everything that changes the trained networks (see the module docstring)."""
     # not max_time: a guard that stopped a member is recorded in its done.json (see the module docstring)
     trainer = {k: v for k, v in _plain(cfg.trainer).items()
                if k in ("max_epochs", "max_steps", "limit_train_batches", "precision")}
+    labels = prepared.visibility_paths.get(cfg.visibility.source)
+    inputs = prepared.inputs
+    read = {"landmarks": inputs.file(prepared.landmarks_path), "labels": inputs.file(labels),
+            "cameras": inputs.cameras, "images": inputs.images(),
+            "split": {s: inputs.split(s) for s in ("train", "val")}}
+    inputs.save()
     return {"scene": {"name": cfg.scene.name, "kind": cfg.scene.kind, "downsample": cfg.scene.image_downsample,
                       "landmarks": prepared.landmarks_path.name},
             "visibility": {"source": cfg.visibility.source, "params": _plain(cfg.visibility.params),
-                           "file": prepared.visibility_paths.get(cfg.visibility.source, Path("")).name},
+                           "file": (labels or Path("")).name},
+            "inputs": read,
             "backbone": _plain(cfg.backbone), "model": _plain(cfg.model), "partition": _plain(cfg.partition),
             "ensemble": [cfg.ensemble.landmarks_per_member, cfg.ensemble.num_members],
             # neither the number of workers nor the memory layout changes the weights
@@ -144,6 +171,11 @@ def obtain_member(cfg: DictConfig, prepared: PreparedScene, member: int, landmar
         reused = reuse_finished(cfg, member, member_dir, key_hash, record_key)
         if reused is not None:
             return reused
+        if cfg.resume and member_dir.exists():
+            repair_member(member_dir, member)
+            reused = reuse_finished(cfg, member, member_dir, key_hash, record_key)  # best restored from last?
+            if reused is not None:
+                return reused
         return fit(member_dir, record_key)
     finally:
         lock.release()
@@ -165,8 +197,14 @@ def reuse_finished(cfg: DictConfig, member: int, member_dir: Path, key_hash: str
         return None
     max_time = _plain(cfg.trainer).get("max_time")
     best, done = member_dir / BEST_CKPT, member_dir / DONE_RECORD
-    if done.exists() and best.exists():
-        record = json.loads(done.read_text())
+    record = read_record(done) if done.exists() and best.exists() else None
+    if record is not None and (problem := checkpoint_problem(best, record)) is not None:
+        log.warning("member %d: %s: %s; not reused (recovered before training)", member, best, problem)
+        record = None
+    if record is not None and not record.get("checkpoint"):  # an older record, verified by the zip check above
+        record["checkpoint"] = file_record(best)
+        atomic_write_text(done, json.dumps(record))
+    if record is not None:
         if not record.get("stopped_by_max_time"):
             log.info("member %d already trained: %s", member, best)
             return best
@@ -189,11 +227,114 @@ def reuse_finished(cfg: DictConfig, member: int, member_dir: Path, key_hash: str
 
 def record_done(member_dir: Path, record_key: str, best: Path, best_score: float | None, epochs: int, max_time,
                 stopped_by_max_time: bool) -> None:
-    """Mark a member trained: its key (MEMBER_RECORD) and what its training gave (DONE_RECORD)."""
+    """Mark a member trained: its key (MEMBER_RECORD) and what its training gave (DONE_RECORD), with the size and
+    SHA-256 of the best checkpoint it vouches for."""
+    problem = zip_problem(best)
+    if problem is not None:  # never vouch for a checkpoint that cannot be read back
+        raise ArtifactError(best, f"the checkpoint just written is unreadable: {problem}")
     atomic_write_text(member_dir / MEMBER_RECORD, record_key)
     atomic_write_text(member_dir / DONE_RECORD, json.dumps({"best": str(best), "best_score": best_score,
                                                             "epochs": int(epochs), "max_time": max_time,
-                                                            "stopped_by_max_time": stopped_by_max_time}))
+                                                            "stopped_by_max_time": stopped_by_max_time,
+                                                            "checkpoint": file_record(best)}))
+
+
+def read_record(path: Path) -> dict | None:
+    """A JSON record (done.json, member.json), or None with a warning naming it when it is unreadable."""
+    try:
+        record = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        return None
+    except (ValueError, OSError) as err:
+        log.warning("%s: unreadable record (%s); ignored", path, err)
+        return None
+    if not isinstance(record, dict):
+        log.warning("%s: expected a JSON object, found %s; ignored", path, type(record).__name__)
+        return None
+    return record
+
+
+def checkpoint_problem(checkpoint: Path, done: dict | None = None) -> str | None:
+    """What is wrong with a member's checkpoint, or None when it is intact.
+
+    With the ``done.json`` that vouches for it: size and SHA-256 against its record (the stat fast path reads
+    nothing). A record without a checksum (written before they were recorded) or none: the zip integrity check."""
+    if not checkpoint.is_file():
+        return "missing"
+    recorded = (done or {}).get("checkpoint")
+    if recorded:
+        if matches_record(checkpoint, recorded):
+            return None
+        return (f"not the checkpoint done.json vouches for ({checkpoint.stat().st_size} bytes, recorded "
+                f"{recorded.get('size')} bytes, or another SHA-256)")
+    return zip_problem(checkpoint)
+
+
+def checkpoint_digest(checkpoint: Path) -> str:
+    """SHA-256 of a member's checkpoint: from its done.json while the file is unchanged, else by reading it."""
+    recorded = ((read_record(checkpoint.parent / DONE_RECORD) or {}).get("checkpoint") or {})
+    if recorded and all(recorded.get(k) == v for k, v in file_stat(checkpoint).items()):
+        return recorded["sha256"]
+    return file_sha256(checkpoint)
+
+
+def _best_epoch_state(last: Path) -> tuple[bool, int | None]:
+    """(whether ``last`` holds the epoch best.ckpt was saved at, its epoch): from the state the best-checkpoint
+    callback stored in it (its score at that epoch equals the best score)."""
+    ckpt = torch.load(last, map_location="cpu", weights_only=False)  # our own file, verified by zip_problem
+    for state in (ckpt.get("callbacks") or {}).values():
+        if isinstance(state, dict) and Path(str(state.get("best_model_path") or "")).name == BEST_CKPT:
+            best, current = state.get("best_model_score"), state.get("current_score")
+            same = best is not None and current is not None and float(best) == float(current)
+            return same, ckpt.get("epoch")
+    return False, ckpt.get("epoch")
+
+
+def repair_member(member_dir: Path, member: int) -> None:
+    """Recover a member whose checkpoints cannot be read (truncated, overwritten), before it is trained.
+
+    - bad ``last.ckpt``: replaced by a copy of an intact ``best.ckpt`` (a full checkpoint of the best epoch: the
+      resume continues from there), else deleted (training starts again);
+    - bad ``best.ckpt``: restored from an intact ``last.ckpt`` that holds the same epoch, else the member's
+      checkpoints and done.json are deleted and it is trained again (the best epoch's weights are gone).
+
+    Each step logs a warning naming the file. Call it under the member's lock.
+    """
+    best, last, done = member_dir / BEST_CKPT, member_dir / LAST_CKPT, member_dir / DONE_RECORD
+    record = read_record(done)
+    if done.exists() and record is None:
+        done.unlink()
+    best_problem = checkpoint_problem(best, record) if best.exists() else None
+    last_problem = zip_problem(last) if last.exists() else None
+    if last_problem is not None:
+        if best.exists() and best_problem is None:
+            log.warning("member %d: %s: %s; resuming from %s instead (the best epoch)", member, last, last_problem,
+                        best.name)
+            _copy_checkpoint(best, last)
+        else:
+            log.warning("member %d: %s: %s; deleted", member, last, last_problem)
+            last.unlink()
+    if best_problem is None:
+        return
+    same_epoch, epoch = _best_epoch_state(last) if last.exists() else (False, None)
+    if same_epoch:
+        log.warning("member %d: %s: %s; restored from %s, which holds the same epoch (%s)", member, best,
+                    best_problem, last.name, epoch)
+        _copy_checkpoint(last, best)
+        if record is not None:
+            record["checkpoint"] = file_record(best)
+            atomic_write_text(done, json.dumps(record))
+        return
+    why = "no last.ckpt" if not last.exists() else f"{last.name} holds epoch {epoch}, not the best one"
+    log.warning("member %d: %s: %s; the best epoch cannot be recovered (%s): the member is trained again", member,
+                best, best_problem, why)
+    for path in (best, last, done):
+        path.unlink(missing_ok=True)
+
+
+def _copy_checkpoint(source: Path, target: Path) -> None:
+    with atomic_path(target) as tmp:
+        shutil.copyfile(source, tmp)
 
 
 def find_trained_twin(out_dir: Path, key_hash: str) -> Path | None:
@@ -202,12 +343,16 @@ def find_trained_twin(out_dir: Path, key_hash: str) -> Path | None:
     own = out_dir.resolve()
     for record in sorted(out_dir.parent.glob(f"*/member_*/{MEMBER_RECORD}")):
         twin = record.parent
-        if twin.parent.resolve() == own or json.loads(record.read_text()).get("hash") != key_hash:
+        if twin.parent.resolve() == own or (read_record(record) or {}).get("hash") != key_hash:
             continue
-        done = twin / DONE_RECORD
-        if done.exists() and (twin / BEST_CKPT).exists() and not json.loads(done.read_text()).get(
-                "stopped_by_max_time"):
-            return twin
+        done = read_record(twin / DONE_RECORD)
+        if done is None or done.get("stopped_by_max_time") or not (twin / BEST_CKPT).exists():
+            continue
+        problem = checkpoint_problem(twin / BEST_CKPT, done)
+        if problem is not None:
+            log.warning("%s: %s; not copied", twin / BEST_CKPT, problem)
+            continue
+        return twin
     return None
 
 
@@ -215,10 +360,15 @@ def copy_member(twin: Path, member_dir: Path) -> Path:
     """Copy a finished member (its best checkpoint and training record) into ``member_dir``; returns the copy's
     best checkpoint. A copy, not a link: a retrain of either folder (``resume=false``) must not rewrite the other."""
     best = member_dir / BEST_CKPT
-    with atomic_path(best) as tmp:
-        shutil.copyfile(twin / BEST_CKPT, tmp)
-    record = json.loads((twin / DONE_RECORD).read_text())
-    record.update(best=str(best), copied_from=str(twin))
+    record = read_record(twin / DONE_RECORD)
+    if record is None:
+        raise ArtifactError(twin / DONE_RECORD, "unreadable record of the twin to copy")
+    _copy_checkpoint(twin / BEST_CKPT, best)
+    copied = file_record(best)
+    if record.get("checkpoint") and copied["sha256"] != record["checkpoint"]["sha256"]:
+        best.unlink()
+        raise ArtifactError(best, f"the copy of {twin / BEST_CKPT} differs from it (SHA-256); not used")
+    record.update(best=str(best), copied_from=str(twin), checkpoint=copied)
     atomic_write_text(member_dir / DONE_RECORD, json.dumps(record))
     return best
 

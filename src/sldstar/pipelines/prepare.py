@@ -12,6 +12,11 @@ run with the same config does no work and a run with another config never reuses
 
 ``<tag>`` is the configured tag followed by a hash of the selection config and the SfM model, so landmark sets
 made with different settings live side by side.
+
+Each stage's key holds, besides its settings, a content fingerprint of every input it reads (:class:`SceneInputs`):
+an edited pose, intrinsics file, SfM model, depth map or landmark file re-runs exactly the stages that read it.
+Generation holds a lock on the scene folder and each stage a lock on its outputs, so a second ``prepare`` waits
+and then reuses the result (docs/reliability.md).
 """
 
 from __future__ import annotations
@@ -19,13 +24,21 @@ from __future__ import annotations
 import json
 import logging
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 from omegaconf import DictConfig
 
-from sldstar.io_utils import atomic_write_text, config_hash
-from sldstar.pipelines.artifacts import fingerprint, run_stage
+from sldstar.io_utils import array_hash, atomic_write_text, config_hash
+from sldstar.pipelines.artifacts import (
+    DIGESTS_FILE,
+    FileDigests,
+    hold_lock,
+    remove_stale_generation,
+    run_stage,
+    scene_lock_file,
+)
 from sldstar.pipelines.artifacts import plain_config as _plain
 from sldstar.scene.indoor6 import Indoor6Scene, read_depth, read_landmarks, read_visibility, session_of
 
@@ -40,14 +53,20 @@ VISIBILITY_SOURCES = ("mesh", "sfm", "sfm_depth")
 
 
 def ensure_scene(scene_cfg, progress: bool = True) -> Indoor6Scene:
-    """Open the configured scene; a synthetic scene is generated first (cached by its config hash)."""
+    """Open the configured scene; a synthetic scene is generated first (cached by its config hash).
+
+    Generation holds the scene's lock (``<root>/.locks/<name>.lock``): a second process waits for the first one's
+    scene and reuses it instead of replacing the folder under it; temporary folders of an interrupted generation
+    are removed under that lock."""
     scene_cfg = _plain(scene_cfg)
     root = Path(scene_cfg["root"])
     if scene_cfg["kind"] == "synthetic":
         from sldstar.scene.synthetic import SyntheticSceneConfig, generate_scene
 
         gen_cfg = SyntheticSceneConfig(**scene_cfg.get("generator", {}))
-        scene = generate_scene(gen_cfg, root, scene_cfg["name"], progress=progress)
+        with hold_lock(scene_lock_file(root, scene_cfg["name"]), f"scene {scene_cfg['name']}"):
+            remove_stale_generation(root, scene_cfg["name"])
+            scene = generate_scene(gen_cfg, root, scene_cfg["name"], progress=progress)
     else:
         scene = Indoor6Scene(root, scene_cfg["name"])
     scene.validate()
@@ -57,6 +76,51 @@ def ensure_scene(scene_cfg, progress: bool = True) -> Indoor6Scene:
 # ----------------------------------------------------------------------------------------------
 # Results
 # ----------------------------------------------------------------------------------------------
+
+
+class SceneInputs:
+    """Content fingerprints of what the stages (and training) read from a scene, for their keys.
+
+    Poses and intrinsics are hashed as parsed (the scene has read every one of them already); files (SfM model,
+    depth maps, images, label files, meshes) by their SHA-256 through :class:`FileDigests`, stored in
+    ``<scene>/.digests.json``, so a file is read again only after its size or times changed.
+    """
+
+    def __init__(self, scene: Indoor6Scene):
+        self.scene = scene
+        self.digests = FileDigests(scene.scene_dir / DIGESTS_FILE)
+
+    @cached_property
+    def cameras(self) -> str:
+        """K, R, t and image size of every frame (all of them: poses.txt and intrinsics.txt)."""
+        return array_hash(*camera_arrays(self.scene))
+
+    @cached_property
+    def frames(self) -> str:
+        """The image list and each image's COLMAP name (how SfM images map to frames)."""
+        return config_hash([[f.name, f.intrinsics.colmap_name] for f in self.scene.frames])
+
+    def split(self, name: str) -> str:
+        return array_hash(self.scene.split_indices(name))
+
+    def model(self) -> list:
+        """[name, sha256] of the files of the SfM model (train images)."""
+        return self.digests.fingerprint(p for p in self.scene.colmap_dir().glob("*") if not p.name.startswith("."))
+
+    def file(self, path: Path | None) -> str | None:
+        return None if path is None else self.digests.digest(path)
+
+    def files(self, paths) -> dict:
+        """One entry for many files (depth maps, images): their number and a hash of their [name, sha256] list."""
+        listed = self.digests.fingerprint(paths)
+        return {"count": len(listed), "sha256": config_hash(listed)}
+
+    def images(self, indices=None) -> dict:
+        frames = self.scene.frames if indices is None else [self.scene.frames[i] for i in indices]
+        return self.files(self.scene.image_path(f.name) for f in frames)
+
+    def save(self) -> None:
+        self.digests.save()
 
 
 @dataclass
@@ -69,6 +133,11 @@ class PreparedScene:
     landmarks_path: Path
     visibility_paths: dict[str, Path] = field(default_factory=dict)
     mesh_path: Path | None = None
+    inputs: SceneInputs | None = None
+
+    def __post_init__(self):
+        if self.inputs is None:
+            self.inputs = SceneInputs(self.scene)
 
     @property
     def landmarks(self) -> np.ndarray:
@@ -100,23 +169,22 @@ def camera_arrays(scene: Indoor6Scene):
             np.array([f.height for f in scene.frames]))
 
 
-def _model_files(scene: Indoor6Scene) -> list[Path]:
-    return sorted(scene.colmap_dir().glob("*"))
-
-
 # ----------------------------------------------------------------------------------------------
 # Stage 2: landmarks
 # ----------------------------------------------------------------------------------------------
 
 
-def landmark_stage(scene: Indoor6Scene, scene_cfg: dict) -> tuple[str, Path, Path, dict]:
+def landmark_stage(scene: Indoor6Scene, scene_cfg: dict, inputs: SceneInputs | None = None) -> tuple[str, Path, Path]:
+    """Landmark selection and the SfM-track labels; reads the SfM model and the frames' COLMAP names."""
     from sldstar.landmarks.selection import SelectionConfig, select_from_model, sfm_visibility
     from sldstar.scene.colmap import read_model
 
+    inputs = inputs or SceneInputs(scene)
     num = int(scene_cfg["num_landmarks"])
     sel_cfg = SelectionConfig(**scene_cfg.get("selection", {}))
-    key = {"selection": _plain(scene_cfg.get("selection", {})), "num_landmarks": num,
-           "model": fingerprint(_model_files(scene))}
+    key = {"selection": _plain(scene_cfg.get("selection", {})), "num_landmarks": num, "model": inputs.model(),
+           "frames": inputs.frames}
+    inputs.save()
     tag = f"{scene_cfg.get('landmark_tag', '')}{config_hash(key)[:6]}"
     lm_path = scene.landmark_path(num, tag)
     sfm_vis_path = scene.visibility_path(num, tag, "_sfm")
@@ -134,8 +202,8 @@ def landmark_stage(scene: Indoor6Scene, scene_cfg: dict) -> tuple[str, Path, Pat
         write_landmarks(lm_path, model.xyz[selected])
         log.info("selected %d landmarks from %d SfM points", len(selected), model.num_points)
 
-    run_stage("landmarks", [lm_path, sfm_vis_path], key, compute)
-    return tag, lm_path, sfm_vis_path, key
+    run_stage("landmarks", [lm_path, sfm_vis_path], key, compute, lock_dir=scene.scene_dir, digests=inputs.digests)
+    return tag, lm_path, sfm_vis_path
 
 
 # ----------------------------------------------------------------------------------------------
@@ -173,7 +241,10 @@ def depth_files(scene: Indoor6Scene) -> list[Path | None]:
     return files
 
 
-def mesh_stage(scene: Indoor6Scene, scene_cfg: dict, progress: bool = True) -> tuple[Path, DepthSource, dict]:
+def mesh_stage(scene: Indoor6Scene, scene_cfg: dict, progress: bool = True,
+               inputs: SceneInputs | None = None) -> tuple[Path, DepthSource, Path]:
+    """Depth alignment + TSDF fusion; reads the SfM model, the depth maps, every camera and the train split.
+    Returns the mesh, the aligned depth and the alignment record."""
     from sldstar.scene.colmap import read_model
     from sldstar.visibility.depth_alignment import DepthAlignmentConfig, align_depths, track_length_mask
     from sldstar.visibility.tsdf import fuse_tsdf, write_mesh
@@ -184,10 +255,13 @@ def mesh_stage(scene: Indoor6Scene, scene_cfg: dict, progress: bool = True) -> t
             f"{scene.depth_dir}: no depth maps found (expected depth/<image>.npy monocular depth, e.g. from a "
             "monocular depth network, or the release's depth/<image>.scaled_depth.npy); the mesh visibility source "
             "needs them (use visibility=sfm to train without)")
+    inputs = inputs or SceneInputs(scene)
     align_cfg_dict = _plain(scene_cfg.get("alignment", {}))
     tsdf_cfg = _plain(scene_cfg.get("tsdf", {}))
-    key = {"alignment": align_cfg_dict, "tsdf": tsdf_cfg, "model": fingerprint(_model_files(scene)),
-           "depth": fingerprint([f for f in files if f is not None])}
+    key = {"alignment": align_cfg_dict, "tsdf": tsdf_cfg, "model": inputs.model(),
+           "depth": inputs.files(f for f in files if f is not None), "cameras": inputs.cameras,
+           "frames": inputs.frames, "train": inputs.split("train")}
+    inputs.save()
     h = config_hash(key)[:10]
     mesh_dir = scene.scene_dir / "mesh"
     mesh_path, align_path = mesh_dir / f"mesh-{h}.ply", mesh_dir / f"alignment-{h}.json"
@@ -222,11 +296,11 @@ def mesh_stage(scene: Indoor6Scene, scene_cfg: dict, progress: bool = True) -> t
         write_mesh(mesh, mesh_path)
         atomic_write_text(align_path, json.dumps(report))
 
-    run_stage("mesh", [mesh_path, align_path], key, compute)
-    report = json.loads(align_path.read_text())
+    run_stage("mesh", [mesh_path, align_path], key, compute, lock_dir=scene.scene_dir, digests=inputs.digests)
+    report = json.loads(align_path.read_text())  # verified by run_stage: its content is what the stage wrote
     print(f"dense mesh: {report['images_kept']} of {report['images_train']} train images kept after depth "
           f"alignment -> {mesh_path}")
-    return mesh_path, DepthSource(scene, files, np.array(report["scale"]), np.array(report["shift"])), key
+    return mesh_path, DepthSource(scene, files, np.array(report["scale"]), np.array(report["shift"])), align_path
 
 
 # ----------------------------------------------------------------------------------------------
@@ -234,14 +308,24 @@ def mesh_stage(scene: Indoor6Scene, scene_cfg: dict, progress: bool = True) -> t
 # ----------------------------------------------------------------------------------------------
 
 
-def visibility_stage(scene, source, num, tag, lm_path, sfm_vis_path, lm_key, mesh_info, params) -> Path:
+def visibility_stage(scene, source, num, tag, lm_path, sfm_vis_path, mesh_info, params,
+                     inputs: SceneInputs | None = None) -> Path:
+    """Labels of one source; reads the landmarks, every camera and the mesh (mesh) or the SfM labels and the
+    aligned depth maps (sfm_depth)."""
     from sldstar.scene.indoor6 import write_visibility
 
     if source == "sfm":
         return sfm_vis_path
+    inputs = inputs or SceneInputs(scene)
     K, R, t, W, H = camera_arrays(scene)
-    mesh_path, depth, mesh_key = mesh_info
-    key = {"source": source, "params": params, "landmarks": config_hash(lm_key), "mesh": config_hash(mesh_key)}
+    mesh_path, depth, align_path = mesh_info
+    key = {"source": source, "params": params, "landmarks": inputs.file(lm_path), "cameras": inputs.cameras}
+    if source == "mesh":
+        key["mesh"] = inputs.file(mesh_path)
+    else:  # sfm_depth: the metric depth maps are the raw files through the fitted alignment
+        key.update(sfm_labels=inputs.file(sfm_vis_path), alignment=inputs.file(align_path),
+                   depth=inputs.files(f for f in depth.files if f is not None))
+    inputs.save()
     # The label file name carries a hash of what made it, so labels from other mesh or threshold settings never
     # overwrite each other and a trained ensemble (keyed by this name) always knows which labels it saw.
     path = scene.visibility_path(num, tag, f"_{source}-{config_hash(key)[:6]}")
@@ -264,7 +348,7 @@ def visibility_stage(scene, source, num, tag, lm_path, sfm_vis_path, lm_key, mes
             raise ValueError(f"unknown visibility source {source!r}; expected one of {VISIBILITY_SOURCES}")
         write_visibility(path, vis)
 
-    run_stage(f"visibility:{source}", [path], key, compute)
+    run_stage(f"visibility:{source}", [path], key, compute, lock_dir=scene.scene_dir, digests=inputs.digests)
     return path
 
 
@@ -290,8 +374,11 @@ def label_quality_stage(prepared: PreparedScene, scene_cfg: dict) -> Path | None
         log.info("no ground-truth mesh at %s: label quality report skipped", gt_mesh)
         return None
     out = scene.scene_dir / "reports" / f"label_quality-{prepared.num_landmarks}{prepared.tag}.md"
-    key = {"sources": {s: fingerprint([p]) for s, p in prepared.visibility_paths.items()},
-           "gt": fingerprint([gt_mesh]), "mesh": fingerprint([prepared.mesh_path] if prepared.mesh_path else [])}
+    inputs = prepared.inputs
+    key = {"sources": {s: inputs.file(p) for s, p in prepared.visibility_paths.items()},
+           "gt": inputs.file(gt_mesh), "mesh": inputs.file(prepared.mesh_path),
+           "landmarks": inputs.file(prepared.landmarks_path), "cameras": inputs.cameras, "train": inputs.split("train")}
+    inputs.save()
 
     def compute():
         K, R, t, W, H = camera_arrays(scene)
@@ -315,9 +402,27 @@ def label_quality_stage(prepared: PreparedScene, scene_cfg: dict) -> Path | None
             atomic_write_text(out, text)
         atomic_write_text(out.with_suffix(".json"), json.dumps(scalars, default=float, indent=1))
 
-    run_stage("label_quality", [out], key, compute)
+    run_stage("label_quality", [out], key, compute, lock_dir=scene.scene_dir, digests=inputs.digests)
     print(out.read_text())
     return out
+
+
+def pictures_stage(prepared: PreparedScene) -> list[Path]:
+    """The top view and the landmark patch mosaic; reads the landmarks, the SfM model, the mesh, the labels, the
+    train cameras and the train images."""
+    from sldstar.evaluation.pictures import draw_pictures, picture_paths
+
+    scene, inputs = prepared.scene, prepared.inputs
+    train = scene.split_indices("train")
+    key = {"landmarks": inputs.file(prepared.landmarks_path), "model": inputs.model(),
+           "mesh": inputs.file(prepared.mesh_path),
+           "labels": {s: inputs.file(p) for s, p in prepared.visibility_paths.items()},
+           "cameras": inputs.cameras, "train": inputs.split("train"), "images": inputs.images(train)}
+    inputs.save()
+    outputs = list(picture_paths(prepared))
+    run_stage("pictures", outputs, key, lambda: draw_pictures(prepared), lock_dir=scene.scene_dir,
+              digests=inputs.digests)
+    return outputs
 
 
 # ----------------------------------------------------------------------------------------------
@@ -334,23 +439,22 @@ def prepare_scene(scene_cfg, sources=VISIBILITY_SOURCES, params: dict | None = N
     if unknown:
         raise ValueError(f"unknown visibility sources {sorted(unknown)}; expected {VISIBILITY_SOURCES}")
     scene = ensure_scene(scene_cfg, progress=progress)
+    inputs = SceneInputs(scene)
     num = int(scene_cfg["num_landmarks"])
-    tag, lm_path, sfm_vis_path, lm_key = landmark_stage(scene, scene_cfg)
-    prepared = PreparedScene(scene, num, tag, lm_path, {"sfm": sfm_vis_path})
+    tag, lm_path, sfm_vis_path = landmark_stage(scene, scene_cfg, inputs)
+    prepared = PreparedScene(scene, num, tag, lm_path, {"sfm": sfm_vis_path}, inputs=inputs)
     mesh_info = None
     if {"mesh", "sfm_depth"} & set(sources):
-        mesh_info = mesh_stage(scene, scene_cfg, progress=progress)
+        mesh_info = mesh_stage(scene, scene_cfg, progress=progress, inputs=inputs)
         prepared.mesh_path = mesh_info[0]
     for source in sources:
         if source in ("mesh", "sfm_depth"):
             prepared.visibility_paths[source] = visibility_stage(
-                scene, source, num, tag, lm_path, sfm_vis_path, lm_key, mesh_info, _plain(params.get(source, {})))
+                scene, source, num, tag, lm_path, sfm_vis_path, mesh_info, _plain(params.get(source, {})), inputs)
     if label_quality and scene_cfg["kind"] == "synthetic":
         label_quality_stage(prepared, scene_cfg)
     if pictures:
-        from sldstar.evaluation.pictures import prepare_pictures
-
-        prepare_pictures(prepared)
+        pictures_stage(prepared)
     return prepared
 
 

@@ -35,6 +35,7 @@ from sldstar.scene import colmap
 from sldstar.scene.indoor6 import (
     Indoor6Scene,
     Intrinsics,
+    read_image,
     session_of,
     write_intrinsics,
     write_pose,
@@ -192,7 +193,7 @@ def import_colmap_scene(model_dir, image_dir, out_root, name, *, split: str = "s
         file_name = f"image-{rank:06d}.color.jpg"
         file_names[i] = file_name
         src = image_dir / model.image_names[i]
-        img = Image.open(src).convert("RGB")
+        img = Image.fromarray(read_image(src))
         img, K = _square_pixels(img, model.K[i])
         img.save(images_out / file_name, quality=95)
         stem = images_out / file_name[: -len("color.jpg")]

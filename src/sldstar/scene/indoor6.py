@@ -24,6 +24,7 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
 from sldstar.geometry import intrinsics_matrix, is_rotation
 from sldstar.io_utils import atomic_path, atomic_write_bytes, atomic_write_text
@@ -201,8 +202,9 @@ def read_landmarks(path: str | Path) -> np.ndarray:
     except ValueError as err:
         raise SceneFormatError(path, f"first line must be the landmark count, found {lines[0]!r}", 1) from err
     body = [ln for ln in lines[1:] if ln.strip()]
-    if len(body) < n:
-        raise SceneFormatError(path, f"header says {n} landmarks but only {len(body)} lines follow")
+    if len(body) != n:
+        raise SceneFormatError(path, f"the count line says {n} landmarks but {len(body)} landmark lines follow "
+                                     f"(expected exactly {n} lines 'i X Y Z')", 1)
     xyz = np.array([_parse_floats(path, i + 2, body[i].split()[:4], 4)[1:] for i in range(n)]).reshape(n, 3)
     return xyz
 
@@ -252,6 +254,33 @@ def read_depth(path: str | Path) -> np.ndarray:
     if d.ndim != 2:
         raise SceneFormatError(path, f"expected a 2-D depth map, found shape {d.shape}")
     return d.astype(np.float32)
+
+
+def read_image(path: str | Path, expected_size: tuple[int, int] | None = None,
+               resize_to: tuple[int, int] | None = None) -> np.ndarray:
+    """Decode an image file as RGB uint8 (H, W, 3): the one image reader of the project.
+
+    Grayscale, palette and RGBA files are converted as PIL's ``convert("RGB")`` does. ``expected_size`` (W, H):
+    the size the intrinsics file states; another size raises (it would silently break the intrinsics scaling).
+    ``resize_to`` (W', H'): stretch with PIL BILINEAR, the official loader's resize (spec 1.3). Any decoding
+    failure (missing, truncated, not an image) raises :class:`SceneFormatError` naming the file.
+    """
+    path = Path(path)
+    _require_file(path, "image file")
+    try:
+        with Image.open(path) as img:
+            if expected_size is not None and img.size != tuple(expected_size):
+                raise SceneFormatError(path, f"image is {img.size[0]}x{img.size[1]} but its intrinsics file says "
+                                             f"{expected_size[0]}x{expected_size[1]}")
+            rgb = img.convert("RGB")  # decodes the whole file: a truncated one fails here, inside the try
+    except SceneFormatError:
+        raise
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as err:
+        raise SceneFormatError(path, f"cannot decode image ({type(err).__name__}: {err})") from err
+    if resize_to is not None and rgb.size != tuple(resize_to):
+        # PIL's BILINEAR is an antialiasing filter when shrinking; OpenCV/torch bilinear differ (spec 1.3).
+        rgb = rgb.resize(tuple(resize_to), resample=Image.BILINEAR)
+    return np.array(rgb, dtype=np.uint8)  # a writable copy (np.asarray of a PIL image is read-only)
 
 
 def write_depth(path: str | Path, depth_HW: np.ndarray) -> None:
@@ -402,3 +431,6 @@ class Indoor6Scene:
             raise SceneFormatError(self.images_dir / missing[0], "missing image")
         _ = self.frames
         _ = self.split
+        if not self.split["train"]:
+            raise SceneFormatError(self.split_path, "the train split is empty; preparation and training need at "
+                                                    "least one train image (expected a non-empty 'train' list)")
