@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -36,6 +37,8 @@ IMAGES_FILE = "images.npy"
 INTRINSICS_FILE = "K.npy"
 META_FILE = "meta.json"
 CACHE_FORMAT_VERSION = 1
+
+log = logging.getLogger(__name__)
 
 
 def training_intrinsics(frame: Frame, downsample: int) -> tuple[np.ndarray, tuple[int, int]]:
@@ -108,14 +111,20 @@ def _cache_key(scene: Indoor6Scene, size: tuple[int, int], K_M33: np.ndarray) ->
 
 
 def _is_complete(folder: Path, key: str, shape: tuple[int, ...]) -> bool:
+    """Whether ``folder`` holds a complete cache for ``key``; an unreadable file is named in a warning (and the
+    cache then rebuilt by the caller)."""
     meta_path = folder / META_FILE
     if not meta_path.is_file():
         return False
+    path = meta_path
     try:
         meta = json.loads(meta_path.read_text())
-        images = np.load(folder / IMAGES_FILE, mmap_mode="r")
-        K = np.load(folder / INTRINSICS_FILE, mmap_mode="r")
-    except (OSError, ValueError):
+        path = folder / IMAGES_FILE
+        images = np.load(path, mmap_mode="r")
+        path = folder / INTRINSICS_FILE
+        K = np.load(path, mmap_mode="r")
+    except (OSError, ValueError) as err:
+        log.warning("%s: image cache file unreadable (%s); the cache is rebuilt", path, err)
         return False
     return meta.get("key") == key and images.shape == shape and images.dtype == np.uint8 and K.shape == (shape[0], 3, 3)
 

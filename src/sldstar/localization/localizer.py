@@ -44,6 +44,50 @@ class LocalizationResult:
     timings: dict = field(default_factory=dict)
 
 
+def as_rgb_uint8(image) -> np.ndarray:
+    """uint8 (H, W, 3) from uint8 or float-in-[0, 1] RGB or grayscale (H, W) / (H, W, 1); ValueError otherwise."""
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"image must be a numpy array (H, W, 3), got {type(image).__name__}")
+    shape = image.shape
+    if image.ndim == 3 and shape[2] == 1:
+        image = image[..., 0]
+    if image.ndim == 2:
+        image = np.repeat(image[..., None], 3, axis=2)  # grayscale: the same channel three times
+    if image.ndim != 3 or image.shape[2] != 3:
+        hint = " (RGBA: pass image[..., :3])" if image.ndim == 3 and image.shape[2] == 4 else ""
+        raise ValueError(f"image must be RGB of shape (H, W, 3) or grayscale (H, W); got shape {shape}{hint}")
+    if image.shape[0] == 0 or image.shape[1] == 0:
+        raise ValueError(f"image is empty: shape {shape}")
+    if image.dtype == np.uint8:
+        return image
+    if np.issubdtype(image.dtype, np.floating):
+        lo, hi = (float(image.min()), float(image.max())) if np.isfinite(image).all() else (np.nan, np.nan)
+        if not (0.0 <= lo and hi <= 1.0):
+            raise ValueError(f"a float image must hold values in [0, 1], got range [{lo:g}, {hi:g}] (dtype "
+                             f"{image.dtype}); for 0-255 values pass image.astype(np.uint8)")
+        return np.round(image * 255.0).astype(np.uint8)
+    raise ValueError(f"image must be uint8 or float in [0, 1], got dtype {image.dtype}")
+
+
+def check_intrinsics(K, width: int, height: int) -> np.ndarray:
+    """K as a float (3, 3) pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0; ValueError
+    showing the K passed otherwise. ``width``, ``height``: the image's size in pixels (for the message)."""
+    try:
+        K_arr = np.asarray(K, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"K must be a 3x3 matrix of numbers, got {K!r}") from err
+    if K_arr.shape != (3, 3):
+        raise ValueError(f"K must be 3x3 (intrinsics of the {width}x{height} image in its pixels), got shape "
+                         f"{K_arr.shape}: {K_arr.tolist()}")
+    if not np.all(np.isfinite(K_arr)):
+        raise ValueError(f"K contains NaN or inf: {K_arr.tolist()}")
+    if not (K_arr[0, 0] > 0 and K_arr[1, 1] > 0):
+        raise ValueError(f"K must have positive focal lengths K[0, 0] and K[1, 1] (pixels), got {K_arr.tolist()}")
+    if not np.allclose(K_arr[1, 0], 0) or not np.allclose(K_arr[2], [0, 0, 1]):
+        raise ValueError(f"K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K_arr.tolist()}")
+    return K_arr
+
+
 class Localizer:
     """Ensemble + detection settings + solver, applied to one image at a time."""
 
@@ -61,6 +105,17 @@ class Localizer:
 
         return cls(Ensemble.from_dir(find_ensemble_dir(run_dir), device), **kwargs)
 
+    def check_image(self, image) -> np.ndarray:
+        """The image as uint8 (H, W, 3), converted where that is unambiguous (see :meth:`localize`)."""
+        image = as_rgb_uint8(image)
+        height, width = image.shape[:2]
+        need_w, need_h = self.ensemble.image_size
+        if width < need_w or height < need_h:
+            raise ValueError(f"image is {width}x{height} pixels, smaller than the network input {need_w}x{need_h}: "
+                             "the ensemble was trained on images shrunk to that size and would see an upsampled "
+                             "one; pass an image of at least that size")
+        return image
+
     def _network_input(self, image_HW3: np.ndarray, K: np.ndarray):
         """Stretch to the training input size (PIL bilinear, as in training) and scale K per axis."""
         height, width = image_HW3.shape[:2]
@@ -73,8 +128,15 @@ class Localizer:
         return x, scale_intrinsics(K, sx, sy), (sx, sy)
 
     def localize(self, image_HW3: np.ndarray, K: np.ndarray) -> LocalizationResult:
-        """Localize an RGB uint8 image (H, W, 3) with intrinsics K (3, 3) in its own pixels."""
-        x, K_net, (sx, sy) = self._network_input(image_HW3, np.asarray(K, dtype=np.float64))
+        """Localize an RGB image with intrinsics K (3, 3) in its own pixels.
+
+        The image: uint8 (H, W, 3), or float in [0, 1] (converted to uint8 by rounding, as a decoded file would
+        be), or grayscale (H, W) / (H, W, 1) (replicated to RGB, as PIL's ``convert("RGB")`` does for the
+        training images); at least the network input size (images are only ever shrunk to it, as in training).
+        Anything else raises ValueError saying what was passed and what is expected."""
+        image_HW3 = self.check_image(image_HW3)
+        K = check_intrinsics(K, image_HW3.shape[1], image_HW3.shape[0])
+        x, K_net, (sx, sy) = self._network_input(image_HW3, K)
         t0 = time.perf_counter()
         heat = self.ensemble.heatmaps(x, self.inference)
         t1 = time.perf_counter()

@@ -34,6 +34,7 @@ from sldstar.io_utils import array_hash, atomic_path, atomic_write_text, config_
 from sldstar.pipelines.artifacts import DIGESTS_FILE, FileDigests, plain_config
 from sldstar.pipelines.members import checkpoint_digest
 from sldstar.pipelines.tracking import hydra_run_dir, make_logger
+from sldstar.pipelines.validate import validate_config
 
 log = logging.getLogger(__name__)
 
@@ -310,6 +311,7 @@ def find_ensemble_dir(run_dir) -> Path:
 
 
 def run(cfg: DictConfig) -> float:
+    validate_config(cfg)
     ensemble_dir = find_ensemble_dir(cfg.run_dir)
     run_dir = Path(hydra_run_dir())
     logger = make_logger(cfg, run_dir, group=ensemble_dir.name, name=f"{ensemble_dir.name}-localize",

@@ -385,6 +385,8 @@ def guard_raised(old, new) -> bool:
 
 def _guard_seconds(guard) -> float:
     """Seconds of a trainer.max_time value, parsed by Lightning's own Timer (the one that enforces it)."""
+    if not isinstance(guard, str | dict):  # Lightning's Timer fails on anything else without naming the key
+        raise ValueError(f"trainer.max_time={guard!r}: expected \"DD:HH:MM:SS\" or a dict of timedelta fields")
     try:
         return Timer(duration=guard).time_remaining()
     except MisconfigurationException as e:

@@ -21,6 +21,7 @@ and then reuses the result (docs/reliability.md).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 from dataclasses import dataclass, field
@@ -40,7 +41,14 @@ from sldstar.pipelines.artifacts import (
     scene_lock_file,
 )
 from sldstar.pipelines.artifacts import plain_config as _plain
-from sldstar.scene.indoor6 import Indoor6Scene, read_depth, read_landmarks, read_visibility, session_of
+from sldstar.scene.indoor6 import (
+    Indoor6Scene,
+    SceneFormatError,
+    read_depth,
+    read_landmarks,
+    read_visibility,
+    session_of,
+)
 
 log = logging.getLogger(__name__)
 
@@ -232,6 +240,23 @@ class DepthSource:
         return out
 
 
+@contextlib.contextmanager
+def depth_errors_named(scene: Indoor6Scene, files: list[Path | None]):
+    """Re-raise a DepthDataError about one image's depth map (``err.frame``) as a SceneFormatError naming its file
+    and the image's size: the visibility package knows images by index only."""
+    from sldstar.visibility.depth_alignment import DepthDataError
+
+    try:
+        yield
+    except DepthDataError as err:
+        j = err.frame
+        if j is None or files[j] is None:
+            raise
+        frame = scene.frames[j]
+        raise SceneFormatError(files[j], f"{err}; its image {frame.name} is {frame.width}x{frame.height} "
+                                         "pixels") from err
+
+
 def depth_files(scene: Indoor6Scene) -> list[Path | None]:
     """Per frame: the monocular depth file, else the release's metric scaled_depth file, else None."""
     files = []
@@ -278,8 +303,9 @@ def mesh_stage(scene: Indoor6Scene, scene_cfg: dict, progress: bool = True,
         use &= (obs_frame >= 0) & np.isin(obs_frame, train)
         cfg = DepthAlignmentConfig(**align_cfg_dict)
         provisional = DepthSource(scene, files, np.ones(len(files)), np.zeros(len(files)))
-        result = align_depths(provisional.raw, K, R, t, obs_frame, model.track_xy, model.xyz[point_of_obs], cfg,
-                              obs_mask=use, progress=progress)
+        with depth_errors_named(scene, files):  # W, H: a depth map of another resolution is sampled to scale
+            result = align_depths(provisional.raw, K, R, t, obs_frame, model.track_xy, model.xyz[point_of_obs],
+                                  cfg, obs_mask=use, width=W, height=H, progress=progress)
         kept = np.asarray(result.kept) & np.isin(np.arange(scene.num_images), train)
         report = {
             "images_train": int(len(train)), "images_kept": int(kept.sum()),
@@ -292,7 +318,8 @@ def mesh_stage(scene: Indoor6Scene, scene_cfg: dict, progress: bool = True,
             raise RuntimeError(f"depth alignment kept no image (reasons: {sorted(set(result.reason))}); "
                                f"check the depth maps in {scene.depth_dir} or relax scene.alignment.*")
         source = DepthSource(scene, files, np.asarray(result.scale), np.asarray(result.shift))
-        mesh = fuse_tsdf(source.metric, K, R, t, W, H, np.flatnonzero(kept), progress=progress, **tsdf_cfg)
+        with depth_errors_named(scene, files):
+            mesh = fuse_tsdf(source.metric, K, R, t, W, H, np.flatnonzero(kept), progress=progress, **tsdf_cfg)
         write_mesh(mesh, mesh_path)
         atomic_write_text(align_path, json.dumps(report))
 
@@ -342,8 +369,9 @@ def visibility_stage(scene, source, num, tag, lm_path, sfm_vis_path, mesh_info, 
             from sldstar.visibility.sfm_depth import sfm_depth_visibility
 
             sfm_vis = read_visibility(sfm_vis_path, shape=(num, scene.num_images))
-            vis, _normals = sfm_depth_visibility(sfm_vis, landmarks, K, R, t, W, H, depth.metric, progress=True,
-                                                 **params)
+            with depth_errors_named(scene, depth.files):
+                vis, _normals = sfm_depth_visibility(sfm_vis, landmarks, K, R, t, W, H, depth.metric,
+                                                     progress=True, **params)
         else:
             raise ValueError(f"unknown visibility source {source!r}; expected one of {VISIBILITY_SOURCES}")
         write_visibility(path, vis)
@@ -482,6 +510,9 @@ def prepare_from_config(cfg: DictConfig) -> PreparedScene:
 
 
 def run(cfg: DictConfig) -> None:
+    from sldstar.pipelines.validate import validate_config  # imports every module whose settings it checks
+
+    validate_config(cfg)
     prepared = prepare_from_config(cfg)
     print(f"landmarks: {prepared.landmarks_path}")
     for s, p in prepared.visibility_paths.items():

@@ -37,6 +37,7 @@ from sldstar.pipelines.members import (
 )
 from sldstar.pipelines.prepare import PreparedScene, prepare_from_config
 from sldstar.pipelines.tracking import finish_logger, hydra_run_dir, make_logger
+from sldstar.pipelines.validate import validate_config
 
 log = logging.getLogger(__name__)
 
@@ -138,6 +139,7 @@ def _score(checkpoint) -> float | None:
 
 def run(cfg: DictConfig):
     """Hydra entry: returns the ensemble's recall at 5 cm / 5 deg (for sweepers), or None if not evaluated."""
+    validate_config(cfg)  # every group, before any expensive work
     L.seed_everything(cfg.seed, workers=True)
     run_dir = Path(hydra_run_dir())
     prepared = prepare_from_config(cfg)

@@ -32,7 +32,14 @@ DepthLoader = Callable[[int], "np.ndarray | None"]
 
 
 class DepthDataError(ValueError):
-    """Depth maps are missing, of the wrong shape, or unusable for the requested operation."""
+    """Depth maps are missing, of the wrong shape, or unusable for the requested operation.
+
+    ``frame``: the global index of the image whose depth map is at fault, when there is one (the caller knows
+    its file and names it: sldstar.pipelines.prepare)."""
+
+    def __init__(self, message: str, frame: int | None = None):
+        super().__init__(message)
+        self.frame = frame
 
 
 # ----------------------------------------------------------------------------------------------
@@ -106,7 +113,7 @@ def try_load_depth(load_depth: DepthLoader, j: int) -> np.ndarray | None:
         return None
     depth = np.asarray(depth)
     if depth.ndim != 2:
-        raise DepthDataError(f"depth map of image {j} must be 2-D (H, W), got shape {depth.shape}")
+        raise DepthDataError(f"depth map of image {j} must be 2-D (H, W), got shape {depth.shape}", frame=j)
     return depth
 
 

@@ -156,7 +156,7 @@ def sfm_depth_visibility(sfm_vis, landmarks, K, R, t, width, height, load_depth_
         w, h = int(cams.width[j]), int(cams.height[j])
         if depth.shape != (h, w):
             raise DepthDataError(f"depth map of image {j} has shape {depth.shape}, expected ({h}, {w}) = the "
-                                 "image size (the official constants are in full-resolution pixels)")
+                                 "image size (the official constants are in full-resolution pixels)", frame=j)
         loaded += 1
         # Stage 1: add visibilities where the depth map agrees with the landmark depth.
         if compat:
