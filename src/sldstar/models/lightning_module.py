@@ -206,4 +206,6 @@ def load_detector(checkpoint, map_location="cpu") -> LandmarkDetectorModule:
         return LandmarkDetectorModule.load_from_checkpoint(checkpoint, map_location=map_location)
     except (RuntimeError, EOFError, OSError, ValueError, KeyError, pickle.UnpicklingError) as err:
         problem = zip_problem(checkpoint)
-        raise ArtifactError(checkpoint, f"cannot load this checkpoint: {problem or err}") from err
+        raise ArtifactError(checkpoint, f"cannot load this checkpoint: {problem or err}. Rerunning the training "
+                                        "that made it (same config) recovers it from its other checkpoint or "
+                                        "trains it again") from err

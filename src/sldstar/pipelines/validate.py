@@ -28,18 +28,14 @@ from omegaconf import DictConfig, OmegaConf
 
 from sldstar.landmarks.partition import PARTITION_CRITERIA
 from sldstar.landmarks.selection import SelectionConfig
-from sldstar.localization.detections import DETECTION_METHODS
-from sldstar.localization.ensemble import INFERENCE_MODES
-from sldstar.localization.solver import SolverConfig
-from sldstar.models.backbones import PRETRAINED_MODES, STRIDE_MODES
-from sldstar.models.detectors import DETECTORS, NORMALIZE_MODES
-from sldstar.models.heads import OUTPUT_ACTIVATIONS
-from sldstar.models.lightning_module import DEFAULT_OPTIM, LOSSES
-from sldstar.models.precision import AUTO
 from sldstar.scene.indoor6 import SPLITS
 from sldstar.scene.synthetic.config import SyntheticSceneConfig
 from sldstar.visibility.depth_alignment import DepthAlignmentConfig
 from sldstar.visibility.mesh_visibility import MeshVisibilityConfig
+
+# The groups of training and localization (model, backbone, optim, trainer, solver, ensemble) import their allowed
+# values from the torch / Lightning / timm modules inside their checks: a prepare config has none of these groups,
+# and a no-op `python src/prepare.py` must not pay those imports (about 5 s here).
 
 SCENE_KINDS = ("synthetic", "indoor6", "imported")
 LABEL_SOURCES = ("mesh", "sfm", "sfm_depth", "file")  # visibility.source (file: visibility=release)
@@ -275,7 +271,9 @@ def _prepare(c: _Checker, prep) -> None:
 
 
 def _backbone(c: _Checker, backbone) -> None:
-    import timm  # heavy: imported where needed
+    import timm
+
+    from sldstar.models.backbones import PRETRAINED_MODES, STRIDE_MODES
 
     backbone = c.table("backbone", backbone, {
         "name": text(), "pretrained": choice(PRETRAINED_MODES), "stride_mode": choice(STRIDE_MODES),
@@ -286,6 +284,9 @@ def _backbone(c: _Checker, backbone) -> None:
 
 
 def _model(c: _Checker, model) -> None:
+    from sldstar.models.detectors import DETECTORS, NORMALIZE_MODES
+    from sldstar.models.heads import OUTPUT_ACTIVATIONS
+
     model = c.table("model", model, {"architecture": choice(DETECTORS)}, required=("architecture",),
                     accepted=None if not isinstance(model, dict) else set(model))
     arch = model.get("architecture")
@@ -303,6 +304,8 @@ def _model(c: _Checker, model) -> None:
 
 
 def _ensemble(c: _Checker, ens, scene, vis) -> None:
+    from sldstar.localization.ensemble import INFERENCE_MODES
+
     ens = c.table("ensemble", ens, {
         "name": text(), "landmarks_per_member": integer(1), "num_members": integer(1),
         "member": optional(integer(0)), "inference": choice(INFERENCE_MODES)},
@@ -328,10 +331,10 @@ def _data(c: _Checker, data, model) -> None:
     focal = data.get("focal_range")
     if list_of(number(0, lo_open=True), 2)(focal) is None and not focal[0] <= focal[1]:
         c.add("data.focal_range", focal, "[low, high] with low <= high")
+    from sldstar.models.detectors import DETECTORS, heatmap_stride
+
     patch = data.get("patch_size")
     if _is_int(patch) and isinstance(model, dict) and model.get("architecture") in DETECTORS:
-        from sldstar.models.detectors import heatmap_stride
-
         try:
             stride = heatmap_stride(**{k: v for k, v in model.items()
                                        if k in ("architecture", "output_stride", "upsample")})
@@ -343,6 +346,8 @@ def _data(c: _Checker, data, model) -> None:
 
 
 def _optim(c: _Checker, optim, model) -> None:
+    from sldstar.models.lightning_module import DEFAULT_OPTIM, LOSSES
+
     optim = c.table("optim", optim, {
         "loss": choice(LOSSES), "lr": number(0, lo_open=True), "betas": list_of(number(0, 1, hi_open=True), 2),
         "eps": number(0, lo_open=True), "weight_decay": number(0), "lr_step_epochs": integer(1),
@@ -355,6 +360,8 @@ def _optim(c: _Checker, optim, model) -> None:
 
 
 def _precision_values() -> tuple:
+    from sldstar.models.precision import AUTO
+
     try:  # Lightning's accepted values (a private Literal; if it moves, Lightning checks them itself)
         from lightning.fabric.connector import _PRECISION_INPUT
     except ImportError:
@@ -367,7 +374,7 @@ def _precision_values() -> tuple:
 
 
 def _trainer(c: _Checker, trainer) -> None:
-    import lightning as L  # heavy: imported where needed
+    import lightning as L
 
     from sldstar.pipelines.members import guard_raised
 
@@ -404,6 +411,9 @@ def _logger(c: _Checker, logger) -> None:
 
 
 def _solver(c: _Checker, solver) -> None:
+    from sldstar.localization.detections import DETECTION_METHODS
+    from sldstar.localization.solver import SolverConfig
+
     solver = solver if isinstance(solver, dict) else {}
     detection = {"detection_threshold": number(), "detection_method": choice(DETECTION_METHODS),
                  "window": integer(1)}
@@ -417,14 +427,17 @@ def _paths(c: _Checker, paths) -> None:
     c.table("paths", paths, {"data_dir": text(), "models_dir": text(), "cache_dir": text()})
 
 
-TOP_LEVEL = {
-    "train": {"seed": integer(0, 2**32 - 1), "resume": boolean(), "evaluate": boolean(),
-              "eval_split": choice((*SPLITS, "all"))},
-    "prepare": {"seed": integer(0, 2**32 - 1)},
-    "localize": {"seed": integer(0, 2**32 - 1), "run_dir": text(), "split": choice((*SPLITS, "all")),
-                 "inference": choice(INFERENCE_MODES), "device": text(), "batch_size": integer(1),
-                 "max_images": optional(integer(1))},
-}
+def _top_level(task: str) -> dict[str, Check]:
+    """The top-level keys of a train, prepare or localize config."""
+    seed = {"seed": integer(0, 2**32 - 1)}
+    if task == "prepare":
+        return seed
+    if task == "localize":
+        from sldstar.localization.ensemble import INFERENCE_MODES
+
+        return {**seed, "run_dir": text(), "split": choice((*SPLITS, "all")), "inference": choice(INFERENCE_MODES),
+                "device": text(), "batch_size": integer(1), "max_images": optional(integer(1))}
+    return {**seed, "resume": boolean(), "evaluate": boolean(), "eval_split": choice((*SPLITS, "all"))}
 
 
 def validate_config(cfg: DictConfig | dict) -> None:
@@ -437,9 +450,8 @@ def validate_config(cfg: DictConfig | dict) -> None:
             cfg = OmegaConf.to_container(cfg, resolve=True)
         except Exception as err:  # noqa: BLE001 - an interpolation that cannot be resolved, named by OmegaConf
             raise ConfigError([f"cannot resolve the configuration: {err}"]) from err
-    task = cfg.get("task", "train")
-    top = {k: v for k, v in cfg.items() if k in TOP_LEVEL.get(task, {})}
-    c.table("", top, TOP_LEVEL.get(task, {}))
+    schema = _top_level(cfg.get("task", "train"))
+    c.table("", {k: v for k, v in cfg.items() if k in schema}, schema)
     groups: dict[str, Callable[[], None]] = {
         "paths": lambda: _paths(c, cfg["paths"]),
         "scene": lambda: _scene(c, cfg["scene"]),
@@ -459,7 +471,7 @@ def validate_config(cfg: DictConfig | dict) -> None:
     for group, check in groups.items():
         if group in cfg:
             check()
-    if task == "localize" and isinstance(cfg.get("run_dir"), str) and not Path(cfg["run_dir"]).exists():
+    if cfg.get("task") == "localize" and isinstance(cfg.get("run_dir"), str) and not Path(cfg["run_dir"]).exists():
         c.add("run_dir", cfg["run_dir"], "an existing training run or ensemble folder")
     if c.problems:
         raise ConfigError(c.problems)
