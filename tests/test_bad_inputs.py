@@ -378,7 +378,7 @@ CONFIG_FAULTS = {
     "model.dilations=[0]": "model.dilations=[0]",
     "backbone.name=efficientnet_lite9": "backbone.name='efficientnet_lite9'",
     "ensemble.member=7": "ensemble.member=7",
-    "scene.num_landmarks=30": "scene.num_landmarks=30 landmarks in all",
+    "scene.num_landmarks=30": "ensemble=20x2: needs 40 landmarks (20 x 2) but scene.num_landmarks=30",
     "scene.selection.radius_decay=2": "scene.selection: radius_decay must lie in (0, 1)",
     "scene.tsdf.sdf_trunc=0.01": "scene.tsdf.sdf_trunc=0.01",
     "visibility.params.depth_tolerance_m=abc": "visibility.params.depth_tolerance_m='abc'",

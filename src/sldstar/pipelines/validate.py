@@ -315,8 +315,8 @@ def _ensemble(c: _Checker, ens, scene, vis) -> None:
         c.add("ensemble.member", member, f"a member index in [0, {b}) (ensemble.num_members={b})")
     num = (scene or {}).get("num_landmarks")
     if _is_int(a) and _is_int(b) and _is_int(num) and (vis or {}).get("source") != "file" and a * b > num:
-        c.add("ensemble", f"{a}x{b}", f"at most scene.num_landmarks={num} landmarks in all (a x b = {a * b}); "
-                                      "raise scene.num_landmarks or choose a smaller ensemble")
+        c.problems.append(f"ensemble={ens.get('name')}: needs {a * b} landmarks ({a} x {b}) but scene.num_landmarks="
+                          f"{num}; raise scene.num_landmarks or choose a smaller ensemble")
 
 
 def _data(c: _Checker, data, model) -> None:
