@@ -346,7 +346,7 @@ def _data(c: _Checker, data, model) -> None:
 
 
 def _optim(c: _Checker, optim, model) -> None:
-    from sldstar.models.lightning_module import DEFAULT_OPTIM, LOSSES
+    from sldstar.models.lightning_module import DEFAULT_OPTIM, LOSSES, SIGMOID_LOSSES
 
     optim = c.table("optim", optim, {
         "loss": choice(LOSSES), "lr": number(0, lo_open=True), "betas": list_of(number(0, 1, hi_open=True), 2),
@@ -354,9 +354,10 @@ def _optim(c: _Checker, optim, model) -> None:
         "lr_gamma": number(0, 1, lo_open=True), "min_lr": number(0), "loss_reduction": choice(LOSS_REDUCTIONS),
         "grad_spike_threshold": optional(number(0, lo_open=True))}, accepted=set(DEFAULT_OPTIM))
     activation = (model or {}).get("output_activation", "none") if isinstance(model, dict) else None
-    if optim.get("loss") == "focal" and activation not in (None, "sigmoid"):
-        c.add("model.output_activation", activation, "sigmoid with optim.loss=focal (heatmaps in (0, 1)); the "
-                                                      "loss=focal group sets both")
+    loss = optim.get("loss")
+    if loss in SIGMOID_LOSSES and activation not in (None, "sigmoid"):
+        c.add("model.output_activation", activation, f"sigmoid with optim.loss={loss} (heatmaps in (0, 1)); the "
+                                                      f"loss={loss} group sets both")
 
 
 def _precision_values() -> tuple:
