@@ -88,7 +88,7 @@ def main() -> None:
     hashed_mb = sum(r["size"] for r in records.values()) / 2**20
     print("\n| in process | seconds |")
     print("|---|---|")
-    print(f"| validate_config (every group) | {t_validate:.3f} |")
+    print(f"| validate_config of the prepare config | {t_validate:.3f} |")
     print(f"| prepare_from_config, all stages fresh, digest records warm (the no-op) | {t_warm:.3f} |")
     print(f"| the same with the digest records removed ({len(records)} files, {hashed_mb:.0f} MB hashed once) | "
           f"{t_cold:.3f} |")

@@ -144,16 +144,14 @@ def test_mesh_labels_without_depth_files_fail_clearly(tiny_prepared, tmp_path):
 def test_localizer_api_and_figure(trained, tmp_path):
     from pathlib import Path
 
-    from PIL import Image
-
     from sldstar.localization.localizer import Localizer
-    from sldstar.scene.indoor6 import Indoor6Scene
+    from sldstar.scene.indoor6 import Indoor6Scene, read_image
 
     cfg, _, run_dir = trained
     loc = Localizer.from_run(run_dir)
     scene = Indoor6Scene(cfg.paths.data_dir, cfg.scene.name)
     frame = scene.frames[int(scene.split_indices("test")[0])]
-    image = np.asarray(Image.open(scene.image_path(frame.name)).convert("RGB"))
+    image = read_image(scene.image_path(frame.name))
     result = loc.localize(image, frame.K)
     assert set(result.timings) == {"network", "detection", "solver"}
     assert len(result.uv) == len(result.landmark_ids) == len(result.xyz) == len(result.weights)
