@@ -36,26 +36,6 @@ def test_selection_config_change_gives_new_landmark_file(tiny_prepared, tiny_ove
     assert path != tiny_prepared.landmarks_path and path.exists()
 
 
-@pytest.fixture(scope="module")
-def trained(tiny_prepared, tiny_overrides, tmp_path_factory):
-    import os
-
-    from sldstar.pipelines.train import run
-
-    run_dir = tmp_path_factory.mktemp("run")
-    old = os.getcwd()
-    os.chdir(run_dir)  # without Hydra the run directory is the working directory
-
-    overrides = [*tiny_overrides, "ensemble=20x2", "trainer=debug", "data.patch_size=32", "data.batch_size=2",
-                 "data.num_workers=0", "data.val_max_images=2", "scene.image_downsample=1"]
-    try:
-        cfg = compose_config("train", overrides)
-        recall = run(cfg)
-    finally:
-        os.chdir(old)
-    return cfg, recall, run_dir
-
-
 def test_train_writes_ensemble_and_metrics(trained):
     from pathlib import Path
 
@@ -98,11 +78,10 @@ def test_resolve_with_other_exponent_uses_cached_predictions(trained, tmp_path, 
     monkeypatch.setattr(localize, "RETIME_IMAGES", 2)
     cfg, _, run_dir = trained
     ens = find_ensemble_dir(run_dir)
-    solver = dict(cfg.solver)  # the training run's detection settings, only the exponent changes
-    assert solver["weight_exponent"] != 1.0
-    solver["weight_exponent"] = 1.0
-    m = evaluate_ensemble(ens, solver_cfg=solver, out_dir=tmp_path, progress=False)
-    assert m["predictions_cached"] is True
+    # the training run's settings (its detections are cached), only the exponent changes
+    assert cfg.solver.weight_exponent != 1.0
+    m = evaluate_ensemble(ens, {"solver": {"weight_exponent": 1.0}}, out_dir=tmp_path, progress=False)
+    assert m["predictions_cached"] is True and m["solver"] == {**cfg.solver, "weight_exponent": 1.0}
     # the cached detections are re-timed in this job, on RETIME_IMAGES images
     assert m["timed_images"] == 2 < m["num_images"] and m["time_network_s"] > 0
     assert (tmp_path / "metrics.json").exists() and (tmp_path / "poses.txt").exists()
@@ -179,11 +158,10 @@ def test_batched_inference_gives_the_same_poses(trained, tmp_path):
     cfg, _, run_dir = trained
     ens = find_ensemble_dir(run_dir)
     # a low detection threshold so the barely trained tiny networks give the solver something to work with
-    solver = {**dict(cfg.solver), "detection_threshold": 0.0}
     poses = {}
     for mode in ("sequential", "batched"):
-        m = evaluate_ensemble(ens, solver_cfg=solver, inference=mode, out_dir=tmp_path / mode, use_cache=False,
-                              progress=False)
+        m = evaluate_ensemble(ens, {"inference": mode, "solver": {"detection_threshold": 0.0}},
+                              out_dir=tmp_path / mode, use_cache=False, progress=False)
         assert m["predictions_cached"] is False and m["inference"] == mode
         poses[mode] = np.loadtxt(tmp_path / mode / "poses.txt", usecols=range(1, 13))
     seq, bat = poses["sequential"], poses["batched"]

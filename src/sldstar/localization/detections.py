@@ -4,13 +4,16 @@ A detector outputs one heatmap per landmark at output stride ``ds``. Heatmap cel
 corresponds to input pixel (x, y) = (ds * j, ds * i): there is no half-pixel offset (spec 4.3), so a
 sub-pixel cell position (x_cell, y_cell) maps to input pixels by a plain multiplication by ds.
 
-Two sub-pixel methods (spec 7 "Detection and sub-pixel location", 9 "Sub-pixel step", 11):
+Three sub-pixel methods (spec 7 "Detection and sub-pixel location", 9 "Sub-pixel step", 11):
 
 - ``"window"`` (the paper's method, default): value-weighted mean of the cell coordinates over a
   ``window x window`` patch centred at the argmax; negative heatmap values are clipped to 0 before
   weighting. At the borders the patch is shrunk symmetrically per axis so it stays centred on the argmax
   (a patch cut off on one side only would pull the estimate towards the interior). A landmark is detected
   iff its raw peak v > threshold (paper: "prune v <= 0.3").
+- ``"square_window"`` (the public SLD, branch main ``inference.py``'s ``compute_2d3d``): the same weighted
+  mean, but near a border the patch stays square: its side is ``P = min(1 + 2 * d, window)`` with ``d`` the
+  distance of the argmax to the nearest of the four borders (17 cells at ds 4 in the official recipe).
 - ``"global_centroid"`` (the official 3dv24 code, for compatibility): ``h <- h * [h > thr]``, ``h <- h**2``,
   detected iff ``max(h) > thr`` (i.e. v > sqrt(0.3) = 0.548 for thr 0.3), position = weighted centroid over
   the WHOLE map with the official ``+1e-4`` in the denominator. Two blobs above the threshold are averaged
@@ -26,7 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-DETECTION_METHODS = ("window", "global_centroid")
+DETECTION_METHODS = ("window", "square_window", "global_centroid")
+WINDOW_METHODS = ("window", "square_window")
 
 # Official 3dv24 centroid denominator guard (spec 7 step 4); kept only in the compat method.
 _OFFICIAL_CENTROID_EPS = 1e-4
@@ -34,6 +38,35 @@ _OFFICIAL_CENTROID_EPS = 1e-4
 
 class DetectionInputError(ValueError):
     """Heatmaps or detection parameters are not of the expected form."""
+
+
+@dataclass
+class DetectionConfig:
+    """How heatmaps become detections (Hydra keys ``solver.detection_threshold``, ``solver.window``,
+    ``solver.detection_method``; the defaults are the paper's and the ``solver=prosac`` group's).
+
+    Attributes:
+        threshold: a landmark is detected iff its raw peak v > threshold (``"global_centroid"``: the official
+            threshold on the zeroed and squared map, see the module docstring).
+        window: side of the sub-pixel window in heatmap cells (odd; the window methods only).
+        method: one of DETECTION_METHODS.
+    """
+
+    threshold: float = 0.3
+    window: int = 17
+    method: str = "window"
+
+    def validate(self) -> None:
+        """Raise DetectionInputError naming the first setting that is out of range."""
+        if self.method not in DETECTION_METHODS:
+            raise DetectionInputError(f"solver.detection_method must be one of {DETECTION_METHODS}, "
+                                      f"got {self.method!r}")
+        if not np.isfinite(self.threshold):
+            raise DetectionInputError(f"solver.detection_threshold must be finite, got {self.threshold}")
+        if self.method in WINDOW_METHODS and (int(self.window) != self.window or self.window < 1
+                                              or self.window % 2 == 0):
+            raise DetectionInputError(f"solver.window must be an odd positive integer (heatmap cells), "
+                                      f"got {self.window}")
 
 
 @dataclass(frozen=True)
@@ -66,7 +99,7 @@ class Detections:
         return channels, uv, peak
 
 
-def _validate(heatmaps, output_stride: float, window: int, method: str) -> torch.Tensor:
+def _validate(heatmaps, output_stride: float, threshold: float, window: int, method: str) -> torch.Tensor:
     if isinstance(heatmaps, np.ndarray):
         heatmaps = torch.from_numpy(heatmaps)
     if not isinstance(heatmaps, torch.Tensor):
@@ -80,24 +113,26 @@ def _validate(heatmaps, output_stride: float, window: int, method: str) -> torch
     if not output_stride > 0:
         raise DetectionInputError(f"output_stride must be > 0 (input pixels per heatmap cell), got "
                                   f"{output_stride}")
-    if method not in DETECTION_METHODS:
-        raise DetectionInputError(f"method must be one of {DETECTION_METHODS}, got {method!r}")
-    if method == "window" and (int(window) != window or window < 1 or window % 2 == 0):
-        raise DetectionInputError(f"window must be an odd positive integer (heatmap cells), got {window}")
+    DetectionConfig(threshold, window, method).validate()
     # Half-precision maps would quantise the coordinate sums; compute in float32 at least.
     return heatmaps if heatmaps.dtype == torch.float64 else heatmaps.float()
 
 
-def _window_centroid(heat_BLHW: torch.Tensor, window: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Peak value (B, L) and window-weighted sub-pixel cell position (B, L, 2) as (x, y)."""
+def _window_centroid(heat_BLHW: torch.Tensor, window: int, square: bool = False
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Peak value (B, L) and window-weighted sub-pixel cell position (B, L, 2) as (x, y). ``square``: the
+    public SLD's border rule (one half-width for both axes, module docstring) instead of per-axis shrinking."""
     B, L, H, W = heat_BLHW.shape
     flat = heat_BLHW.reshape(B, L, H * W)
     peak, argmax = flat.max(dim=-1)  # (B, L)
     row, col = argmax // W, argmax % W
     r = window // 2
-    # Half-widths shrunk per axis at the borders so the window stays centred on the argmax.
+    # Half-widths shrunk at the borders so the window stays centred on the argmax: per axis, or (square) by
+    # the distance to the nearest border for both axes.
     half_y = torch.minimum(torch.minimum(row, (H - 1) - row), torch.full_like(row, r))
     half_x = torch.minimum(torch.minimum(col, (W - 1) - col), torch.full_like(col, r))
+    if square:
+        half_y = half_x = torch.minimum(half_y, half_x)
 
     offsets = torch.arange(-r, r + 1, device=heat_BLHW.device)
     dy = offsets.view(1, 1, -1, 1)  # (1, 1, win, 1)
@@ -138,9 +173,9 @@ def _official_global_centroid(heat_BLHW: torch.Tensor, threshold: float):
 def extract_detections(
     heatmaps,
     output_stride: float,
-    threshold: float = 0.3,
-    window: int = 17,
-    method: str = "window",
+    threshold: float = DetectionConfig.threshold,
+    window: int = DetectionConfig.window,
+    method: str = DetectionConfig.method,
 ) -> Detections:
     """Detect every landmark of every image from its heatmap.
 
@@ -149,15 +184,16 @@ def extract_detections(
         output_stride: input pixels per heatmap cell, ds (8 for SLD*, 4 for SLD).
         threshold: detection threshold on the raw peak v (``"window"``), or the official threshold on
             the zeroed-and-squared map (``"global_centroid"``, see the module docstring).
-        window: side of the square patch in heatmap cells (odd), only for ``"window"``.
-        method: ``"window"`` (paper) or ``"global_centroid"`` (official 3dv24 code).
+        window: side of the square patch in heatmap cells (odd), only for the window methods.
+        method: ``"window"`` (paper), ``"square_window"`` (public SLD) or ``"global_centroid"`` (official
+            3dv24 code).
 
     Returns:
         :class:`Detections` with ``uv`` in input-image pixels, on the device of ``heatmaps``.
     """
-    heat = _validate(heatmaps, output_stride, window, method)
-    if method == "window":
-        peak, cell_xy = _window_centroid(heat, int(window))
+    heat = _validate(heatmaps, output_stride, threshold, window, method)
+    if method in WINDOW_METHODS:
+        peak, cell_xy = _window_centroid(heat, int(window), square=(method == "square_window"))
         detected = peak > threshold
     else:
         peak, cell_xy, detected = _official_global_centroid(heat, threshold)

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sldstar.localization.detections import extract_detections
+from sldstar.localization.detections import DetectionConfig, extract_detections
 
 INFERENCE_MODES = ("sequential", "batched")
 
@@ -110,13 +110,15 @@ class Ensemble:
         return out.unbind(0)
 
     @torch.no_grad()
-    def detect(self, images_B3HW: torch.Tensor, mode: str = "sequential", threshold: float = 0.3,
-               window: int = 17, method: str = "window") -> EnsembleDetections:
+    def detect(self, images_B3HW: torch.Tensor, mode: str = "sequential",
+               threshold: float = DetectionConfig.threshold, window: int = DetectionConfig.window,
+               method: str = DetectionConfig.method) -> EnsembleDetections:
         """Detections of every landmark of every member, merged in global-id order of the members' parts."""
         return self.detect_heatmaps(self.heatmaps(images_B3HW, mode), threshold, window, method)
 
-    def detect_heatmaps(self, heatmaps: list[torch.Tensor], threshold: float = 0.3, window: int = 17,
-                        method: str = "window") -> EnsembleDetections:
+    def detect_heatmaps(self, heatmaps: list[torch.Tensor], threshold: float = DetectionConfig.threshold,
+                        window: int = DetectionConfig.window,
+                        method: str = DetectionConfig.method) -> EnsembleDetections:
         peaks, uvs, detected = [], [], []
         for heat in heatmaps:
             det = extract_detections(heat, self.output_stride, threshold=threshold, window=window, method=method)

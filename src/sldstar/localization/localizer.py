@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,8 +19,9 @@ import torch
 from PIL import Image
 
 from sldstar.geometry import scale_intrinsics
-from sldstar.localization.detections import detection_weights
+from sldstar.localization.detections import DetectionConfig, detection_weights
 from sldstar.localization.ensemble import Ensemble
+from sldstar.localization.settings import resolve_settings
 from sldstar.localization.solver import SolverConfig, solve_pose
 
 
@@ -45,20 +47,46 @@ class LocalizationResult:
 
 
 class Localizer:
-    """Ensemble + detection settings + solver, applied to one image at a time."""
+    """Ensemble + detection settings + solver, applied to one image at a time.
 
-    def __init__(self, ensemble: Ensemble, solver: SolverConfig | None = None, detection_threshold: float = 0.3,
-                 window: int = 17, detection_method: str = "window", inference: str = "sequential"):
+    ``Localizer(ensemble)`` detects with the settings its members were validated with (their checkpoints'
+    ``detection``; the defaults of DetectionConfig if they disagree) and solves with SolverConfig's defaults;
+    ``Localizer.from_run(folder)`` uses the settings that folder was evaluated with. Each argument given
+    replaces that setting.
+    """
+
+    def __init__(self, ensemble: Ensemble, solver: SolverConfig | None = None, detection_threshold: float | None = None,
+                 window: int | None = None, detection_method: str | None = None, inference: str = "sequential"):
         self.ensemble = ensemble
         self.solver = solver or SolverConfig()
         self.solver.validate()
-        self.detection = {"threshold": detection_threshold, "window": window, "method": detection_method}
+        base = _members_detection(ensemble)
+        detection = DetectionConfig(
+            threshold=base.threshold if detection_threshold is None else detection_threshold,
+            window=base.window if window is None else window,
+            method=base.method if detection_method is None else detection_method)
+        detection.validate()
+        self.detection = {"threshold": detection.threshold, "window": detection.window, "method": detection.method}
         self.inference = inference
 
     @classmethod
-    def from_run(cls, run_dir: str | Path, device: str = "cpu", **kwargs) -> Localizer:
+    def from_run(cls, run_dir: str | Path, device: str = "cpu", **overrides) -> Localizer:
+        """The ensemble of a run, training run or ensemble folder with the settings it was evaluated with
+        (sldstar.localization.settings). ``overrides`` replace single settings: ``detection_threshold``,
+        ``window``, ``detection_method``, ``inference``, and ``solver`` (a SolverConfig replaces the run's
+        solver, a dict of SolverConfig fields changes those fields only)."""
         from sldstar.pipelines.localize import find_ensemble_dir
 
+        unknown = sorted(set(overrides) - {"solver", "detection_threshold", "window", "detection_method",
+                                           "inference"})
+        if unknown:
+            raise TypeError(f"Localizer.from_run got unknown setting(s) {unknown}")
+        solver = overrides.pop("solver", None)
+        changes = {"solver": dict(solver) if isinstance(solver, Mapping) else {}}
+        settings = resolve_settings(run_dir, changes)
+        kwargs = {"solver": solver if isinstance(solver, SolverConfig) else settings.solver,
+                  "detection_threshold": settings.detection.threshold, "window": settings.detection.window,
+                  "detection_method": settings.detection.method, "inference": settings.inference, **overrides}
         return cls(Ensemble.from_dir(find_ensemble_dir(run_dir), device), **kwargs)
 
     def _network_input(self, image_HW3: np.ndarray, K: np.ndarray):
@@ -124,3 +152,11 @@ class Localizer:
             fig.savefig(tmp, bbox_inches="tight")
         plt.close(fig)
         return out_path
+
+
+def _members_detection(ensemble: Ensemble) -> DetectionConfig:
+    """The detection settings the members were validated with (checkpoint hparams ``detection``), if they agree."""
+    found = {tuple(sorted(dict(m.hparams.get("detection") or {}).items())) for m in ensemble.members}
+    if len(found) != 1:
+        return DetectionConfig()
+    return DetectionConfig(**dict(found.pop()))

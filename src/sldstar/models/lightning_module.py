@@ -13,12 +13,14 @@ the output stride and the detection settings.
 
 from __future__ import annotations
 
+import dataclasses
+
 import lightning as L
 import numpy as np
 import torch
 
 from sldstar.evaluation.metrics import detection_errors
-from sldstar.localization.detections import extract_detections
+from sldstar.localization.detections import DetectionConfig, extract_detections
 from sldstar.models import build_detector
 from sldstar.models.backbones import pretrained_mode
 
@@ -189,6 +191,6 @@ FOCAL_EPS = 1e-4  # probabilities are clamped to [eps, 1 - eps] before the logs 
 DEFAULT_OPTIM = {"loss": "mse", "lr": 1e-3, "betas": [0.9, 0.999], "eps": 1e-4, "weight_decay": 0.01,
                  "lr_step_epochs": 40, "lr_gamma": 0.5, "min_lr": 5e-5, "loss_reduction": "sum",
                  "grad_spike_threshold": 1e4}
-DEFAULT_DETECTION = {"threshold": 0.3, "window": 17, "method": "window"}
+DEFAULT_DETECTION = dataclasses.asdict(DetectionConfig())
 
 __all__ = ["LandmarkDetectorModule"]

@@ -1,15 +1,24 @@
 """Evaluation of a trained ensemble (``python src/localize.py run_dir=...``; also the end of ``src/train.py``).
 
-Per image: members -> heatmap detections (peak v, sub-pixel uv) -> prune v <= threshold -> weights w = v^e ->
-PROSAC + weighted refinement -> cam_from_world -> errors against the ground-truth pose.
+Per image: decode + resize -> members -> heatmap detections (peak v, sub-pixel uv) -> prune v <= threshold ->
+weights w = v^e -> PROSAC + weighted refinement -> cam_from_world -> errors against the ground-truth pose.
+
+The settings come from the folder evaluated, with what the caller sets on top (sldstar.localization.settings):
+``localize.py run_dir=<run>`` gives the answer the run gave.
 
 Outputs in the output folder (the Hydra run dir):
 
 - ``metrics.json``: the keys of sldstar.evaluation.metrics (recall as a fraction, medians, detection errors) plus
-  ``time_network_s`` / ``time_detection_s`` / ``time_solver_s`` (median per image), ``model_size_mb`` (fp32
-  weights of all members), ``checkpoint_size_mb`` (files on disk), ``peak_memory_mb``, ``predictions_cached``,
-  ``timed_images`` (the images the times are medians over: all, or RETIME_IMAGES for cached detections).
+  ``time_decode_s`` / ``time_network_s`` / ``time_detection_s`` / ``time_solver_s`` (median per image; decoding
+  includes resizing to the network input) and ``time_per_image_s`` (median of their per-image sum),
+  ``model_size_mb`` (fp32 weights of all members), ``checkpoint_size_mb`` (files on disk), ``peak_memory_mb``,
+  ``predictions_cached``, ``timed_images`` (the images the times are medians over: all, or RETIME_IMAGES for
+  cached detections), and the settings used (``split``, ``inference``, ``solver``).
+- ``evaluation.json`` (the settings used) and ``ensemble_dir.txt``: the folder is a run folder that
+  ``localize.py run_dir=`` evaluates again with the same settings.
 - ``poses.txt``: one line per image, columns documented in its header and in the README.
+- ``poses_colmap/``: the estimated poses of the localized images as a COLMAP text model (cameras.txt,
+  images.txt, an empty points3D.txt), in the SfM model's world frame, named as the scene's image files.
 
 Detections are cached in ``<ensemble>/predictions/<split>-<hash>.npz``, keyed by the checkpoints (size and mtime),
 the images and the detection settings; a solver-only change (weight exponent, thresholds) re-solves from the cache,
@@ -29,24 +38,16 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from sldstar.io_utils import atomic_path, atomic_write_text, config_hash
+from sldstar.localization.settings import DETECTION_KEYS, TOP_KEYS, EvaluationSettings, resolve_settings
 from sldstar.pipelines.artifacts import fingerprint, plain_config
 from sldstar.pipelines.tracking import hydra_run_dir, make_logger
 
 log = logging.getLogger(__name__)
 
-DETECTION_KEYS = ("detection_threshold", "detection_method", "window")
 POSES_HEADER = ("# image_name success rot_err_deg trans_err_m num_detections num_inliers "
                 "qw qx qy qz tx ty tz  (estimated cam_from_world; NaN on failure)")
-
-
-def solver_config(solver_cfg):
-    """SolverConfig from the solver config group (every key except the detection ones)."""
-    from sldstar.localization.solver import SolverConfig
-
-    d = plain_config(solver_cfg)
-    cfg = SolverConfig(**{k: v for k, v in d.items() if k not in DETECTION_KEYS})
-    cfg.validate()
-    return cfg, {k: d[k] for k in DETECTION_KEYS}
+COLMAP_DIR = "poses_colmap"  # the estimated poses as a COLMAP text model
+ENSEMBLE_POINTER = "ensemble_dir.txt"  # a run folder's pointer to its ensemble folder
 
 
 def resolve_device(device: str) -> str:
@@ -69,9 +70,10 @@ RETIME_IMAGES = 8  # images re-timed when the detections come from the cache
 
 def predict(ensemble, ensemble_dir: Path, scene, frame_ids: np.ndarray, detection: dict, inference: str,
             downsample: int, use_cache: bool = True, progress: bool = True) -> dict:
-    """Detections of the ensemble on the given frames (cached). Returns arrays peak (n,N), uv (n,N,2),
-    detected (n,N), K (n,3,3) at network resolution, and time_network / time_detection (k,) in seconds for the
-    first k frames: k = n when the networks ran, k = RETIME_IMAGES when the detections came from the cache.
+    """Detections of the ensemble on the given frames (cached). ``detection``: the solver group's detection keys.
+    Returns arrays peak (n,N), uv (n,N,2), detected (n,N), K (n,3,3) at network resolution, and time_decode /
+    time_network / time_detection (k,) in seconds for the first k frames: k = n when the networks ran,
+    k = RETIME_IMAGES when the detections came from the cache.
 
     Cached detections are re-timed on a few images rather than trusting the stored times: those were measured
     whenever the cache was written (another process, maybe a busy machine), and a sweep's time axis must compare
@@ -85,7 +87,7 @@ def predict(ensemble, ensemble_dir: Path, scene, frame_ids: np.ndarray, detectio
             out = {k: z[k] for k in z.files}
         timed = _run_networks(ensemble, scene, frame_ids[:RETIME_IMAGES], detection, inference, downsample,
                               progress=False)
-        out["time_network"], out["time_detection"] = timed["time_network"], timed["time_detection"]
+        out.update({k: v for k, v in timed.items() if k.startswith("time_")})
         out["cached"] = True
         return out
     out = _run_networks(ensemble, scene, frame_ids, detection, inference, downsample, progress)
@@ -97,15 +99,16 @@ def predict(ensemble, ensemble_dir: Path, scene, frame_ids: np.ndarray, detectio
 
 def _run_networks(ensemble, scene, frame_ids: np.ndarray, detection: dict, inference: str, downsample: int,
                   progress: bool) -> dict:
-    """Run the ensemble and the heatmap detection on each frame, timing both (the arrays of predict)."""
+    """Decode each frame, run the ensemble and the heatmap detection on it, timing each step (the arrays of
+    predict)."""
     from tqdm import tqdm
 
     from sldstar.data.image_cache import load_resized_image, training_intrinsics
 
     n, N = len(frame_ids), len(ensemble.landmark_ids)
     out = {"peak": np.zeros((n, N), np.float32), "uv": np.zeros((n, N, 2), np.float32),
-           "detected": np.zeros((n, N), bool), "K": np.zeros((n, 3, 3)), "time_network": np.zeros(n),
-           "time_detection": np.zeros(n)}
+           "detected": np.zeros((n, N), bool), "K": np.zeros((n, 3, 3)), "time_decode": np.zeros(n),
+           "time_network": np.zeros(n), "time_detection": np.zeros(n)}
     sync = torch.cuda.synchronize if ensemble.device.type == "cuda" else (lambda: None)
     for row, j in enumerate(tqdm(frame_ids, desc="localize: networks", disable=not progress)):
         frame = scene.frames[j]
@@ -113,6 +116,7 @@ def _run_networks(ensemble, scene, frame_ids: np.ndarray, detection: dict, infer
         if tuple(size) != tuple(ensemble.image_size):
             raise ValueError(f"{frame.name}: network input would be {size}, but the ensemble was trained at "
                              f"{tuple(ensemble.image_size)}; use the scene.image_downsample it was trained with")
+        t_start = time.perf_counter()  # decoding and resizing count: the official images/s includes them
         img = load_resized_image(scene.image_path(frame.name), (frame.width, frame.height), size)
         x = torch.from_numpy(img).permute(2, 0, 1)[None].float().div(255.0)
         sync()
@@ -124,14 +128,20 @@ def _run_networks(ensemble, scene, frame_ids: np.ndarray, detection: dict, infer
                                        detection["detection_method"])
         t2 = time.perf_counter()
         out["peak"][row], out["uv"][row], out["detected"][row] = det.peak[0], det.uv[0], det.detected[0]
-        out["K"][row], out["time_network"][row], out["time_detection"][row] = K, t1 - t0, t2 - t1
+        out["K"][row], out["time_decode"][row] = K, t0 - t_start
+        out["time_network"][row], out["time_detection"][row] = t1 - t0, t2 - t1
     return out
 
 
-def evaluate_ensemble(ensemble_dir, split: str = "test", solver_cfg=None, inference: str = "sequential",
-                      out_dir=None, device: str = "auto", max_images: int | None = None, use_cache: bool = True,
-                      logger=None, progress: bool = True) -> dict:
-    """Localize every image of ``split`` with the ensemble in ``ensemble_dir``; write metrics.json and poses.txt."""
+def evaluate_ensemble(run_dir, settings: EvaluationSettings | dict | None = None, out_dir=None,
+                      device: str = "auto", use_cache: bool = True, logger=None, progress: bool = True) -> dict:
+    """Localize every image of a split with the ensemble of ``run_dir``; write metrics.json, poses.txt,
+    poses_colmap/, evaluation.json and ensemble_dir.txt into ``out_dir`` (default: the ensemble folder).
+
+    ``run_dir``: an ensemble folder or a run folder (see find_ensemble_dir). ``settings``: the settings to use
+    (EvaluationSettings), or changes to the folder's recorded ones (a dict in the layout of evaluation.json,
+    e.g. ``{"solver": {"weight_exponent": 1.0}}``), or None for the recorded ones as they are.
+    """
     from sldstar.evaluation.metrics import detection_metrics, localization_metrics, pose_errors
     from sldstar.geometry import project
     from sldstar.localization.detections import detection_weights
@@ -140,17 +150,18 @@ def evaluate_ensemble(ensemble_dir, split: str = "test", solver_cfg=None, infere
     from sldstar.scene.indoor6 import Indoor6Scene
     from sldstar.visibility.quality import exact_visibility_of_frames
 
-    ensemble_dir = Path(ensemble_dir)
+    ensemble_dir = find_ensemble_dir(run_dir)
     out_dir = Path(out_dir or ensemble_dir)
-    if solver_cfg is None:
-        solver_cfg = OmegaConf.load(Path(__file__).parents[3] / "conf" / "solver" / "prosac.yaml")
-    cfg, detection = solver_config(solver_cfg)
+    if not isinstance(settings, EvaluationSettings):
+        settings = resolve_settings(run_dir, settings)
+    cfg, split, inference = settings.solver, settings.split, settings.inference
+    detection = {k: settings.solver_group()[k] for k in DETECTION_KEYS}  # the keys of the predictions cache
     manifest = json.loads((ensemble_dir / "ensemble.json").read_text())
     scene = Indoor6Scene(manifest["scene"]["root"], manifest["scene"]["name"])
     downsample = int(manifest["scene"]["image_downsample"])
     frame_ids = scene.split_indices(split)
-    if max_images:
-        frame_ids = frame_ids[:max_images]
+    if settings.max_images:
+        frame_ids = frame_ids[:settings.max_images]
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     ensemble = Ensemble.from_dir(ensemble_dir, resolve_device(device))
     if ensemble.device.type == "cuda":
@@ -192,11 +203,12 @@ def evaluate_ensemble(ensemble_dir, split: str = "test", solver_cfg=None, infere
     metrics.update({
         "split": split, "num_members": len(ensemble.members), "num_landmarks": int(len(ids)),
         "inference": inference, "device": str(ensemble.device),
+        "time_decode_s": float(np.median(pred["time_decode"])),
         "time_network_s": float(np.median(pred["time_network"])),
         "time_detection_s": float(np.median(pred["time_detection"])),
         "time_solver_s": float(np.median(t_solve)),
         # per-image sums over the timed frames (all of them, or the first RETIME_IMAGES of a cached run)
-        "time_per_image_s": float(np.median(pred["time_network"] + pred["time_detection"]
+        "time_per_image_s": float(np.median(pred["time_decode"] + pred["time_network"] + pred["time_detection"]
                                             + t_solve[:len(pred["time_network"])])),
         "timed_images": int(len(pred["time_network"])),
         "model_size_mb": ensemble.checkpoint_bytes / 2**20, "checkpoint_size_mb": ckpt_mb,
@@ -207,11 +219,13 @@ def evaluate_ensemble(ensemble_dir, split: str = "test", solver_cfg=None, infere
         # training peak may dominate it. Run localize.py for the inference-only figure.
         "peak_memory_from_earlier_work": bool(ensemble.device.type != "cuda" and peak_rss_mb <= rss_before / 1024.0),
         "predictions_cached": bool(pred["cached"]),
-        "solver": {**OmegaConf.to_container(OmegaConf.create(dict(cfg.__dict__))), **detection},
-        "ensemble_dir": str(ensemble_dir),
+        "max_images": settings.max_images, "solver": settings.solver_group(), "ensemble_dir": str(ensemble_dir),
     })
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out_dir / "metrics.json", json.dumps(metrics, indent=1, default=float))
+    settings.write(out_dir)
+    if out_dir.resolve() != ensemble_dir.resolve():
+        atomic_write_text(out_dir / ENSEMBLE_POINTER, f"{ensemble_dir}\n")
     lines = [POSES_HEADER]
     for row, j in enumerate(frame_ids):
         q, tt = _rotmat_to_quat(R_est[row]), t_est[row]
@@ -221,6 +235,7 @@ def evaluate_ensemble(ensemble_dir, split: str = "test", solver_cfg=None, infere
     if truly_visible is not None:
         atomic_write_text(out_dir / "detections.txt", _detection_table(
             [scene.image_names[j] for j in frame_ids], det_uv, det_gt_uv, det_visible, truly_visible))
+    write_colmap_poses(out_dir / COLMAP_DIR, scene, frame_ids[success], R_est[success], t_est[success])
     print(metrics_table(scene.name, metrics))
     if logger is not None:
         logger.log_metrics({f"{split}/{k}": v for k, v in metrics.items()
@@ -244,6 +259,17 @@ def _detection_table(names, uv, uv_gt, on_visible, truly_visible_Nn) -> str:
     return "\n".join(lines) + "\n"
 
 
+def write_colmap_poses(model_dir: Path, scene, frame_ids: np.ndarray, R: np.ndarray, t: np.ndarray) -> None:
+    """The estimated poses (cam_from_world) of ``frame_ids`` as a COLMAP text model with the images' own
+    intrinsics, named as the scene's image files (so COLMAP's GUI shows them with ``<scene>/images``)."""
+    from sldstar.scene.colmap import write_posed_images
+
+    frames = [scene.frames[j] for j in frame_ids]
+    write_posed_images(model_dir, [f.name for f in frames], np.array([f.K for f in frames]).reshape(-1, 3, 3),
+                       np.array([f.width for f in frames], int), np.array([f.height for f in frames], int),
+                       np.asarray(R).reshape(-1, 3, 3), np.asarray(t).reshape(-1, 3))
+
+
 def metrics_table(scene_name: str, m: dict) -> str:
     """The official console table (spec 7, 'Outputs'), plus timing."""
     head = ("| scene | median trans (cm) | median rot (deg) | 1cm1deg | 2cm2deg | 5cm5deg | 10cm10deg | 5deg | "
@@ -259,25 +285,33 @@ def metrics_table(scene_name: str, m: dict) -> str:
 
 
 def find_ensemble_dir(run_dir) -> Path:
-    """Accept an ensemble folder or a training run folder (which records its ensemble in ensemble_dir.txt)."""
+    """Accept an ensemble folder or a run folder (a training run or a localize output, which record their ensemble
+    in ensemble_dir.txt)."""
     run_dir = Path(run_dir)
     if (run_dir / "ensemble.json").is_file():
         return run_dir
-    pointer = run_dir / "ensemble_dir.txt"
+    pointer = run_dir / ENSEMBLE_POINTER
     if pointer.is_file():
         return Path(pointer.read_text().strip())
-    raise FileNotFoundError(f"{run_dir}: neither an ensemble folder (ensemble.json) nor a training run "
-                            "(ensemble_dir.txt)")
+    raise FileNotFoundError(f"{run_dir}: neither an ensemble folder (ensemble.json) nor a run folder "
+                            f"({ENSEMBLE_POINTER})")
+
+
+def requested_settings(cfg: DictConfig) -> dict:
+    """The evaluation settings a localize config sets (layout of evaluation.json): every key that is not ``???``
+    (conf/localize.yaml leaves them unset, so that they come from the run)."""
+    requested = {k: cfg[k] for k in TOP_KEYS if k != "solver" and not OmegaConf.is_missing(cfg, k)}
+    requested["solver"] = {k: cfg.solver[k] for k in cfg.solver if not OmegaConf.is_missing(cfg.solver, k)}
+    return plain_config(OmegaConf.create(requested))
 
 
 def run(cfg: DictConfig) -> float:
     ensemble_dir = find_ensemble_dir(cfg.run_dir)
+    settings = resolve_settings(cfg.run_dir, requested_settings(cfg))
     run_dir = Path(hydra_run_dir())
     logger = make_logger(cfg, run_dir, group=ensemble_dir.name, name=f"{ensemble_dir.name}-localize",
                          job_type="localize")
-    metrics = evaluate_ensemble(ensemble_dir, split=cfg.split, solver_cfg=cfg.solver, inference=cfg.inference,
-                                out_dir=run_dir, device=cfg.device, max_images=cfg.max_images,
-                                logger=logger or None)
+    metrics = evaluate_ensemble(cfg.run_dir, settings, out_dir=run_dir, device=cfg.device, logger=logger or None)
     if logger:
         logger.finalize("success")
     return metrics["recall_5cm_5deg"]

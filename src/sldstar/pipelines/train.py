@@ -20,11 +20,12 @@ from omegaconf import DictConfig
 from sldstar.data.datamodule import LandmarkDataModule
 from sldstar.io_utils import atomic_write_text
 from sldstar.landmarks.partition import part_coverage, partition_landmarks
+from sldstar.localization.settings import EvaluationSettings
 from sldstar.models.detectors import heatmap_stride
 from sldstar.models.lightning_module import LandmarkDetectorModule
 from sldstar.models.precision import resolve_precision
 from sldstar.pipelines.artifacts import plain_config as _plain
-from sldstar.pipelines.localize import evaluate_ensemble
+from sldstar.pipelines.localize import ENSEMBLE_POINTER, evaluate_ensemble
 from sldstar.pipelines.members import (
     BEST_CKPT,
     LAST_CKPT,
@@ -153,7 +154,12 @@ def run(cfg: DictConfig):
              ", ".join(f"{100 * c:.0f} %" for c in coverage))
     out_dir = ensemble_dir(cfg, prepared)
     write_manifest(out_dir, cfg, prepared, parts, coverage)
-    atomic_write_text(run_dir / "ensemble_dir.txt", f"{out_dir}\n")
+    # the run and the ensemble carry the settings this config evaluates with (sldstar.localization.settings),
+    # so that localize.py on either gives this run's answer
+    settings = EvaluationSettings.from_train_config(cfg)
+    settings.write(out_dir)
+    settings.write(run_dir)
+    atomic_write_text(run_dir / ENSEMBLE_POINTER, f"{out_dir}\n")
     members = range(b) if cfg.ensemble.member is None else [int(cfg.ensemble.member)]
     for k in members:
         if not 0 <= k < b:
@@ -171,8 +177,7 @@ def run(cfg: DictConfig):
         return None
     # The ensemble-level run: grouped with its members, holds the test metrics.
     logger = make_logger(cfg, run_dir, group=out_dir.name, name=f"{out_dir.name}-ensemble", job_type="ensemble")
-    metrics = evaluate_ensemble(out_dir, split=cfg.eval_split, solver_cfg=cfg.solver,
-                                inference=cfg.ensemble.inference, out_dir=run_dir, logger=logger or None)
+    metrics = evaluate_ensemble(out_dir, settings, out_dir=run_dir, logger=logger or None)
     if logger:
         logger.finalize("success")
         finish_logger(logger)

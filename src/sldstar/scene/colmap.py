@@ -386,8 +386,9 @@ def read_model(model_dir: str | os.PathLike) -> SfMModel:
         raise ColmapModelError(model_dir, f"inconsistent COLMAP model: {err}") from err
 
 
-def write_model(model: SfMModel, model_dir: str | os.PathLike) -> None:
-    """Write ``model`` as a binary COLMAP model (cameras, images, points3D, rigs, frames ``.bin``).
+def write_model(model: SfMModel, model_dir: str | os.PathLike, text: bool = False) -> None:
+    """Write ``model`` as a binary COLMAP model (cameras, images, points3D, rigs, frames ``.bin``; ``.txt``
+    with ``text``).
 
     The files are written into a temporary folder beside ``model_dir`` which then replaces ``model_dir``,
     so a reader never sees a half-written model. An existing ``model_dir`` may hold only COLMAP model files
@@ -405,11 +406,34 @@ def write_model(model: SfMModel, model_dir: str | os.PathLike) -> None:
     model_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{model_dir.name}.", suffix=".part", dir=model_dir.parent))
     try:
-        rec.write_binary(str(tmp))
+        (rec.write_text if text else rec.write_binary)(str(tmp))
         _replace_dir(tmp, model_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def write_posed_images(model_dir: str | os.PathLike, names: Sequence[str], K: np.ndarray, width, height,
+                       R: np.ndarray, t: np.ndarray) -> None:
+    """Write posed images without 3D points as a COLMAP text model (cameras.txt, images.txt, an empty
+    points3D.txt; rigs.txt and frames.txt as COLMAP >= 3.12 writes them), e.g. estimated query poses to open in
+    COLMAP's GUI beside a scene's SfM model (same world frame).
+
+    Args:
+        names: (I,) image names (the names COLMAP's GUI looks up in its image folder).
+        K: (I, 3, 3) pinhole intrinsics at (width, height) (I,) pixels; images with equal K share a camera.
+        R, t: (I, 3, 3), (I, 3) cam_from_world poses, metres.
+    """
+    names = [str(n) for n in names]
+    K = np.asarray(K, dtype=np.float64).reshape(-1, 3, 3)
+    cameras = [pinhole_camera_params(k) for k in K]
+    num = len(names)
+    model = SfMModel(xyz=np.zeros((0, 3)), point_ids=np.zeros(0), errors=np.zeros(0), track_offsets=[0],
+                     track_images=np.zeros(0), track_xy=np.zeros((0, 2)), image_names=names,
+                     image_ids=np.arange(1, num + 1), R=R, t=t, K=K,
+                     width=np.broadcast_to(width, (num,)), height=np.broadcast_to(height, (num,)),
+                     camera_models=[c[0] for c in cameras], params=[c[1] for c in cameras])
+    write_model(model, model_dir, text=True)
 
 
 def _replace_dir(src: Path, dst: Path) -> None:
