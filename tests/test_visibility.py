@@ -254,9 +254,9 @@ def test_align_depths_is_robust_to_outlier_observations(room):
     assert res.num_inliers[5] <= len(sel) - len(bad)
 
 
-def test_align_depths_rescales_keypoints_to_depth_resolution(room):
+def test_align_depths_resamples_depth_of_another_resolution_to_the_image(room):
     mask = room.obs_frame == 4
-    half = {4: room.mono[4][::2, ::2]}  # half-resolution depth (pixel centres move consistently)
+    half = {4: room.mono[4][::2, ::2]}  # half-resolution depth, resampled to W x H before sampling
     res = align_depths(lambda j: half.get(j), room.K, room.R, room.t, room.obs_frame, room.obs_xy, room.obs_xyz,
                        DepthAlignmentConfig(max_mean_residual_m=0.1, inlier_threshold_m=0.1), obs_mask=mask,
                        width=W, height=H)

@@ -28,6 +28,7 @@ from sldstar.io_utils import atomic_write_text, config_hash
 from sldstar.pipelines.artifacts import fingerprint, run_stage
 from sldstar.pipelines.artifacts import plain_config as _plain
 from sldstar.scene.indoor6 import Indoor6Scene, read_depth, read_landmarks, read_visibility, session_of
+from sldstar.visibility.depth_alignment import depth_at_image_size
 
 log = logging.getLogger(__name__)
 
@@ -145,7 +146,10 @@ def landmark_stage(scene: Indoor6Scene, scene_cfg: dict) -> tuple[str, Path, Pat
 
 @dataclass
 class DepthSource:
-    """Metric depth of a frame: the monocular map through the fitted affine map (a * d + b)."""
+    """Metric depth of a frame: the monocular map through the fitted affine map (a * d + b), at the image's
+    resolution (a depth map of another size is resampled to it, or rejected naming the file: depth_at_image_size).
+    A frame without an alignment (no fit: NaN scale) has no metric depth: ``metric`` returns None, which every
+    consumer (TSDF fusion, the sfm_depth labels) reads as "no depth file"."""
 
     scene: Indoor6Scene
     files: list[Path | None]
@@ -155,9 +159,12 @@ class DepthSource:
     def raw(self, j: int) -> np.ndarray:
         if self.files[j] is None:
             raise FileNotFoundError(f"no depth map for {self.scene.image_names[j]} in {self.scene.depth_dir}")
-        return read_depth(self.files[j])
+        frame = self.scene.frames[j]
+        return depth_at_image_size(read_depth(self.files[j]), frame.width, frame.height, str(self.files[j]))
 
-    def metric(self, j: int) -> np.ndarray:
+    def metric(self, j: int) -> np.ndarray | None:
+        if not (np.isfinite(self.scale[j]) and np.isfinite(self.shift[j])):
+            return None
         d = self.raw(j)
         out = self.scale[j] * d + self.shift[j]
         out[~np.isfinite(d) | (d <= 0) | (out <= 0)] = 0.0  # 0 = no depth for TSDF / lookups
@@ -205,7 +212,7 @@ def mesh_stage(scene: Indoor6Scene, scene_cfg: dict, progress: bool = True) -> t
         cfg = DepthAlignmentConfig(**align_cfg_dict)
         provisional = DepthSource(scene, files, np.ones(len(files)), np.zeros(len(files)))
         result = align_depths(provisional.raw, K, R, t, obs_frame, model.track_xy, model.xyz[point_of_obs], cfg,
-                              obs_mask=use, progress=progress)
+                              obs_mask=use, width=W, height=H, progress=progress)
         kept = np.asarray(result.kept) & np.isin(np.arange(scene.num_images), train)
         report = {
             "images_train": int(len(train)), "images_kept": int(kept.sum()),

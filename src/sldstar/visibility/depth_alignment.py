@@ -15,6 +15,9 @@ This module also holds the camera-array validation and the depth-loader contract
   image has no depth file. Raising ``FileNotFoundError``, or a ``SceneFormatError`` for a path that does not
   exist (what :func:`sldstar.scene.indoor6.read_depth` raises), also means "no depth file"; any other error
   propagates, so a corrupt file is reported rather than silently skipped.
+- A depth map of another resolution than its image (monocular networks predict at their own size, e.g. DPT at a
+  multiple of 32 px) is resampled to the image by :func:`depth_at_image_size`, or rejected with the file and
+  both sizes when its aspect ratio is not the image's.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import cv2
 import numpy as np
 
 from sldstar.geometry import project
@@ -108,6 +112,33 @@ def try_load_depth(load_depth: DepthLoader, j: int) -> np.ndarray | None:
     if depth.ndim != 2:
         raise DepthDataError(f"depth map of image {j} must be 2-D (H, W), got shape {depth.shape}")
     return depth
+
+
+#: Largest relative difference between the aspect ratios (W / H) of a depth map and its image that is resampled
+#: rather than rejected: depth networks predict at multiples of 32 px (DPT: 384 x 672 for 720 x 1280, 1.6 % off)
+#: and their own scripts stretch the prediction back to the image; a larger difference means a crop or a
+#: rotated map, which no resampling makes right.
+MAX_ASPECT_DIFFERENCE = 0.05
+
+
+def depth_at_image_size(depth_HW: np.ndarray, width: int, height: int, source: str = "depth map") -> np.ndarray:
+    """The depth map (h, w) at its image's resolution (height, width): itself when the sizes agree, else
+    resampled bilinearly with pixel centres aligned (``cv2.resize``, the convention of sample_depth_bilinear).
+    A resampled pixel with an invalid neighbour (<= 0 or non-finite: no depth) is NaN, so depths across a hole
+    are never invented. Raises DepthDataError naming ``source`` (the file) and both sizes when the aspect ratios
+    differ by more than MAX_ASPECT_DIFFERENCE.
+    """
+    depth_HW = np.asarray(depth_HW)
+    h, w = depth_HW.shape[:2]
+    if (h, w) == (height, width):
+        return depth_HW
+    if depth_HW.ndim != 2 or abs((w / h) / (width / height) - 1.0) > MAX_ASPECT_DIFFERENCE:
+        raise DepthDataError(f"{source}: depth map is {w}x{h} (shape {depth_HW.shape}) but its image is "
+                             f"{width}x{height}; a depth map must be 2-D with the image's aspect ratio (within "
+                             f"{MAX_ASPECT_DIFFERENCE:.0%}) to be resampled to it")
+    depth = depth_HW.astype(np.float32)
+    depth[~(np.isfinite(depth) & (depth > 0))] = np.nan  # NaN spreads to every sample that touches it
+    return cv2.resize(depth, (int(width), int(height)), interpolation=cv2.INTER_LINEAR)
 
 
 def sample_depth_bilinear(depth_HW: np.ndarray, xy_N2: np.ndarray) -> np.ndarray:
@@ -294,8 +325,8 @@ def align_depths(load_depth: DepthLoader, K, R, t, obs_frame, obs_xy, obs_xyz,
             coordinates (top-left pixel centre at (0.5, 0.5)); obs_xyz: (T, 3) its 3D point (world, metres).
         cfg: settings; the caller prunes points by track length (``track_length_mask``) and passes
             ``obs_mask`` (T,) bool to keep only the observations to use.
-        width, height: image size (M,) or scalar in pixels, when the depth maps may have another
-            resolution than the images: keypoints are then rescaled to the depth map's grid.
+        width, height: image size (M,) or scalar in pixels; a depth map of another resolution is resampled
+            to it (depth_at_image_size). Without them every depth map must have its image's resolution.
     Returns:
         :class:`DepthAlignmentResult`. The SfM depth is z of the point in the camera; the mono depth is
         sampled bilinearly at the keypoint. Observations whose projection is more than
@@ -353,7 +384,7 @@ def align_depths(load_depth: DepthLoader, K, R, t, obs_frame, obs_xy, obs_xyz,
         usable = ((z > cfg.min_sfm_depth_m) & (z < cfg.max_sfm_depth_m)
                   & (np.linalg.norm(uv - xy, axis=1) <= cfg.max_reprojection_error_px))
         if cams.width[j] > 0:
-            xy = xy * np.array([depth.shape[1] / cams.width[j], depth.shape[0] / cams.height[j]])
+            depth = depth_at_image_size(depth, cams.width[j], cams.height[j], f"depth map of image {j}")
         d_mono = sample_depth_bilinear(depth, xy)
         usable &= np.isfinite(d_mono)
         d_mono, d_sfm = d_mono[usable], z[usable]
