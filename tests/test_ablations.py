@@ -16,7 +16,7 @@ EXPECTED = {
     "capacity_paper": {"ensemble": ["100x1", "200x1", "300x1", "400x1"]},
     "visibility": {"visibility": ["mesh", "sfm", "sfm_depth"]},
     "weight_exponent": {"solver.weight_exponent": ["0", "1", "1.5", "2", "2.5"]},
-    "architecture": {"architecture": ["sld", "sldstar"]},
+    "architecture": {"architecture": ["sld_public", "sldstar"]},
 }
 EXPECTED["partition_paper"] = EXPECTED["partition"]
 EXPECTED["visibility_paper"] = EXPECTED["visibility"]
@@ -49,10 +49,32 @@ def test_preset_jobs(name):
             a, b = (int(x) for x in value.split("x"))
             assert (job.ensemble.landmarks_per_member, job.ensemble.num_members) == (a, b)
         if key == "architecture":
-            assert job.model.architecture == value and job.backbone.name == (
-                "resnet18" if value == "sld" else "tf_efficientnet_lite0")
+            assert job.model.architecture == value and job.backbone.name == "tf_efficientnet_lite0"
+            assert job.model.output_stride == (4 if value == "sld_public" else 8)
             # equal landmarks in one network: the paper's 300 x 1, and 60 x 1 (scaled by 5) for the quick variant
             assert job.ensemble.name == ("300x1" if paper else "60x1")
+            if value == "sld_public":
+                assert_public_sld_recipe(job)
+
+
+def assert_public_sld_recipe(job):
+    """The public SLD as branch main codes it (spec section 11): 8 + 8 patches of 24 * ds px, sigma 20 / ds, raw
+    peak > 0.1, the square window of 1 + 64 // ds cells, weights v, 10 P3P RANSAC iterations."""
+    ds = job.model.output_stride
+    assert (job.data.positives, job.data.randoms, job.data.sigma) == (8, 8, None)  # None: 20 / ds
+    assert job.data.patch_size in (24 * ds, 64)  # 64: the quickstart's CPU patches
+    s = job.solver
+    assert (s.detection_threshold, s.detection_method, s.window) == (0.1, "square_window", 1 + 64 // ds)
+    assert (s.weight_exponent, s.method, s.official_iterations) == (1.0, "official", 10)
+
+
+def test_public_sld_option_on_any_experiment():
+    """architecture=sld_public gives main's recipe whatever the experiment sets (the quickstart's 5-cell window
+    and 8 px threshold are SLD*'s CPU choices); the ResNet-18 SLD stays an option."""
+    for experiment in ("quickstart", "cpu_reference", "indoor6_sldstar"):
+        assert_public_sld_recipe(_compose([f"experiment={experiment}", "architecture=sld_public"]))
+    sld = _compose(["architecture=sld"])
+    assert (sld.model.architecture, sld.backbone.name) == ("sld", "resnet18")
 
 
 # Every constant of the official 3dv24 training recipe (microsoft/SceneLandmarkLocalization: run_training.py,

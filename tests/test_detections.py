@@ -172,3 +172,34 @@ def test_bad_input_raises(heat, kwargs, match):
     kwargs = {"output_stride": 8, **kwargs}
     with pytest.raises(DetectionInputError, match=match):
         extract_detections(heat, **kwargs)
+
+
+def square_window_reference(heat: np.ndarray, window: int):
+    """The public SLD's compute_2d3d (branch main), per map with explicit loops: the patch side is
+    P = min(1 + 2 * (distance of the argmax to the nearest border), window), weighted by the clipped values."""
+    h, w = heat.shape
+    i, j = np.unravel_index(np.argmax(heat), heat.shape)
+    P = int(min(1 + 2 * min(i, h - 1 - i, j, w - 1 - j), window))
+    patch = np.clip(heat[i - P // 2:i + P // 2 + 1, j - P // 2:j + P // 2 + 1], 0, None)
+    xs, ys = np.meshgrid(np.arange(j - P // 2, j + P // 2 + 1), np.arange(i - P // 2, i + P // 2 + 1))
+    if patch.sum() == 0:
+        return float(heat[i, j]), float(j), float(i)
+    return float(heat[i, j]), (patch * xs).sum() / patch.sum(), (patch * ys).sum() / patch.sum()
+
+
+def test_square_window_is_the_public_sld_rule():
+    gen = torch.Generator().manual_seed(1)
+    B, L, h, w = 1, 6, 88, 160  # 640 x 352 at ds 4
+    heat = 0.1 * torch.randn(B, L, h, w, generator=gen, dtype=torch.float64)
+    peaks_at = [(40, 80), (0, 5), (87, 159), (3, 100), (50, 2), (86, 40)]
+    for l, (i, j) in enumerate(peaks_at):
+        heat[0, l] += gaussian(j + 0.3, i - 0.2, peak=1.5, h=h, w=w, sigma=5.0)
+    det = extract_detections(heat, 4, threshold=0.1, window=17, method="square_window")
+    per_axis = extract_detections(heat, 4, threshold=0.1, window=17, method="window")
+    for l in range(L):
+        peak, x, y = square_window_reference(heat[0, l].numpy(), 17)
+        assert det.peak[0, l].item() == pytest.approx(peak, abs=1e-12) and det.detected[0, l]
+        np.testing.assert_allclose(det.uv[0, l].numpy(), [4 * x, 4 * y], atol=1e-9)
+    # in the interior both rules agree; near a border the square one narrows both axes
+    torch.testing.assert_close(det.uv[0, 0], per_axis.uv[0, 0])
+    assert not torch.allclose(det.uv[0, 3], per_axis.uv[0, 3])

@@ -476,7 +476,8 @@ def test_pretrained_flag_is_kept_in_config():
 
 
 @pytest.mark.parametrize(("architecture", "kwargs", "stride"), [
-    ("sldstar", {}, 8), ("sldstar", {"output_stride": 4}, 4), ("sld", {}, 2), ("sld", {"upsample": False}, 4)])
+    ("sldstar", {}, 8), ("sldstar", {"output_stride": 4}, 4), ("sld_public", {}, 4), ("sld", {}, 2),
+    ("sld", {"upsample": False}, 4)])
 def test_heatmap_stride_without_building_matches_the_network(architecture, kwargs, stride):
     from sldstar.models.detectors import heatmap_stride
 
@@ -484,3 +485,22 @@ def test_heatmap_stride_without_building_matches_the_network(architecture, kwarg
     assert heatmap_stride(architecture, num_landmarks=2, **kwargs) == net.output_stride == stride
     with torch.no_grad():
         assert net(torch.rand(1, 3, 64, 64)).shape[-1] == 64 // stride
+
+
+def test_public_sld_is_sldstar_at_4x_stride():
+    """architecture=sld_public (branch main's EfficientNetSLD) is SLD*'s network with every stage after layer1 at
+    1/4: the same parameters, so SLD*'s weights load strictly, and the same maps on a 1/4 grid."""
+    from sldstar.models import SLDPublic
+
+    torch.manual_seed(0)
+    public = build_detector("sld_public", num_landmarks=5).eval()
+    assert isinstance(public, SLDPublic) and public.config["architecture"] == "sld_public"
+    reference = SLDStar(num_landmarks=5, output_stride=4).eval()
+    reference.load_state_dict(public.state_dict(), strict=True)
+    images = torch.rand(1, 3, 96, 160)
+    with torch.no_grad():
+        out = public(images)
+        torch.testing.assert_close(out, reference(images))
+    assert out.shape == (1, 5, 24, 40) and count_parameters(public) == count_parameters(SLDStar(num_landmarks=5))
+    rebuilt = build_detector(**public.config)
+    assert isinstance(rebuilt, SLDPublic) and rebuilt.output_stride == 4

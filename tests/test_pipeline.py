@@ -391,6 +391,28 @@ def test_sld_baseline_trains_and_localizes(tiny_overrides, tiny_prepared, tmp_pa
     assert metrics["recall_5cm_5deg"] == recall and metrics["num_landmarks"] == 20
 
 
+def test_public_sld_trains_and_localizes_with_its_recipe(tiny_overrides, tiny_prepared, tmp_path, monkeypatch):
+    """architecture=sld_public: 1/4 heatmaps and targets, 8 + 8 patches, and main's inference (square window,
+    peak > 0.1, weights v, 10 official RANSAC iterations) recorded with the run."""
+    from sldstar.models.lightning_module import LandmarkDetectorModule
+    from sldstar.pipelines.localize import find_ensemble_dir
+    from sldstar.pipelines.train import run
+
+    monkeypatch.chdir(tmp_path)
+    cfg = compose_config("train", [*tiny_overrides, f"paths.models_dir={tmp_path / 'models'}",
+                                   "architecture=sld_public", "ensemble=20x1", "trainer=debug", "data.patch_size=32",
+                                   "data.batch_size=2", "data.num_workers=0", "data.val_max_images=1",
+                                   "scene.image_downsample=1"])
+    recall = run(cfg)
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["recall_5cm_5deg"] == recall and metrics["num_landmarks"] == 20
+    assert metrics["solver"]["detection_method"] == "square_window" and metrics["solver"]["method"] == "official"
+    ens = find_ensemble_dir(tmp_path)
+    assert ens.name.startswith("sld_public-20x1-")
+    member = LandmarkDetectorModule.load_from_checkpoint(ens / "member_0" / "best.ckpt", map_location="cpu")
+    assert member.output_stride == 4 and member.hparams.detection["method"] == "square_window"
+
+
 def test_a_source_has_the_same_labels_whichever_job_computes_it(tiny_prepared, tiny_overrides):
     """A visibility=sfm job also computes the mesh and sfm_depth labels (for the label-quality report): with their
     own groups' thresholds, so the report shows the very labels the visibility=mesh job trains on."""

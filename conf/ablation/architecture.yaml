@@ -1,12 +1,14 @@
 # @package _global_
-# SLD (ResNet-18, 1/4, upsampling) vs SLD* (EfficientNet-Lite0, 1/8) at equal landmarks, quick CPU variant: one
-# network of 60 landmarks (the paper's 300 x 1 scaled down by 5, as in `ablation=ensemble`; the SLD* job is the
-# `ablation=capacity` job of the same size).
-# Same as: python src/train.py -m ensemble=60x1 architecture=sld,sldstar
+# The public SLD (branch main: SLD*'s EfficientNet-Lite0 at 4x stride, 8 + 8 patches, raw peak > 0.1, square
+# 17-cell window, weights v, 10 RANSAC iterations) vs SLD* at equal landmarks, quick CPU variant: one network of
+# 60 landmarks (the paper's 300 x 1 scaled down by 5, as in `ablation=ensemble`; the SLD* job is the
+# `ablation=capacity` job of the same size). Both train with the quickstart's CPU adjustments (focal loss, 64 px
+# patches); each is evaluated with its own recipe. The ResNet-18 SLD of the CVPR'22 text: architecture=sld.
+# Same as: python src/train.py -m ensemble=60x1 architecture=sld_public,sldstar
 defaults:
   - override /ensemble: 60x1
 hydra:
   mode: MULTIRUN
   sweeper:
     params:
-      architecture: sld,sldstar
+      architecture: sld_public,sldstar

@@ -7,7 +7,8 @@ pixel (i, j) is the input pixel (s * j, s * i) as the official code maps it (spe
 
 - ``SLDStar`` (spec 5): EfficientNet-Lite0, stride surgery to 1/8 (320 ch), 4 x 80 dilated branches, a 1x1
   conv to L maps, no upsampling. 2,958,848 + 922,560 + 321 L parameters (3,921,533 for L = 125).
-  ``SLDStar(output_stride=4)`` is the public EfficientNet "SLD" of the [main] branch (spec 11).
+  ``SLDPublic`` (architecture ``sld_public``) is that network at 4x output stride: the public EfficientNet "SLD"
+  of the official repository's branch main (the paper's Table 4 row "SLD (public, 300)").
 - ``SLD`` (paper sec. 3): ResNet-18 features at 1/4 with 512 channels, 4 x 128 dilated branches, a 1x1 conv to
   low-resolution heatmaps at 1/4, then a learned transposed-conv upsampling to 1/2; ``output_stride`` = 2.
 """
@@ -160,6 +161,39 @@ class SLDStar(_Detector):
         return self.output(self.head(self.backbone(self.normalize(images))))
 
 
+class SLDPublic(SLDStar):
+    """The public SLD of the official repository's branch main (``EfficientNetSLD`` with its default
+    ``output_downsample=4``): SLD*'s network with the stride surgery on layer4 too (every stage after layer1 at
+    1/4), so heatmaps at 1/4 (88 x 160 for a 640 x 352 image; the same parameters as SLD*). Its training and inference recipe (8 + 8
+    patches, sigma 20/4, raw peak > 0.1, the square 17-cell window, weights v, 10 RANSAC iterations) is the
+    ``architecture=sld_public`` config group."""
+
+    architecture = "sld_public"
+
+    def __init__(
+        self,
+        num_landmarks: int,
+        backbone: str = "tf_efficientnet_lite0",
+        output_stride: int = 4,
+        branch_channels: int = 80,
+        dilations: Sequence[int] = (1, 2, 3, 4),
+        pretrained: str | bool = "none",
+        stride_mode: str = "surgery",
+        normalize_input: str = "none",
+        pretrained_file: str | None = None,
+        output_activation: str = "none",
+    ):  # SLD*'s arguments, only output_stride's default differs (build_detector checks names by this signature)
+        super().__init__(
+            num_landmarks, backbone=backbone, output_stride=output_stride, branch_channels=branch_channels,
+            dilations=dilations, pretrained=pretrained, stride_mode=stride_mode, normalize_input=normalize_input,
+            pretrained_file=pretrained_file, output_activation=output_activation,
+        )  # fmt: skip
+
+    @staticmethod
+    def heatmap_stride(output_stride: int = 4, **_) -> int:
+        return int(output_stride)
+
+
 class SLD(_Detector):
     """The SLD baseline (paper sec. 3, spec 11): features at 1/4 -> dilated head -> 1x1 conv -> low-res
     heatmaps at 1/4 -> learned x2 upsampling (UpsamplingHead) -> heatmaps at 1/2.
@@ -261,10 +295,10 @@ class SLD(_Detector):
         return self.forward_multiscale(images)[self.output_stride]
 
 
-DETECTORS: dict[str, type[_Detector]] = {"sldstar": SLDStar, "sld": SLD}
+DETECTORS: dict[str, type[_Detector]] = {"sldstar": SLDStar, "sld_public": SLDPublic, "sld": SLD}
 
 
-def build_detector(architecture: str = "sldstar", **kwargs) -> SLDStar | SLD:
+def build_detector(architecture: str = "sldstar", **kwargs) -> SLDStar | SLDPublic | SLD:
     """Build a detector from plain hyper-parameters: ``build_detector("sldstar", num_landmarks=125, ...)``.
 
     ``build_detector(**model.config)`` rebuilds the same network. Unknown architectures or arguments raise
