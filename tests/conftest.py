@@ -55,3 +55,46 @@ def trained(tiny_prepared, tiny_overrides, tmp_path_factory):
     finally:
         os.chdir(old)
     return cfg, recall, run_dir
+
+
+def official_efficientnet_sld(num_landmarks: int):
+    """The official EfficientNetSLD at ds = 8 (branch 3dv24, ``models/efficientlitesld.py``), rebuilt from its
+    module layout: timm's full tf_efficientnet_lite0 grouped into layer1..4 (layer1.2 is geffnet's separate
+    ReLU6, here folded into timm's bn1), the stride of layer2[0][0] and layer3[0][0] ``conv_dw`` set to 1, and the
+    aspp_d1..d4 head. Its ``state_dict()`` is a checkpoint in the official key layout; it takes [0, 1] images.
+    Random weights (seed them), with non-trivial BN statistics so that a swapped BN would show."""
+    import timm  # only the tests that rebuild the official network need it
+    import torch
+    from torch import nn
+
+    effnet = timm.create_model("tf_efficientnet_lite0")
+    official = nn.Module()
+    official.pretrained = nn.Module()
+    official.pretrained.layer1 = nn.Sequential(effnet.conv_stem, effnet.bn1, nn.Identity(), *effnet.blocks[0:2])
+    official.pretrained.layer2 = nn.Sequential(*effnet.blocks[2:3])
+    official.pretrained.layer3 = nn.Sequential(*effnet.blocks[3:5])
+    official.pretrained.layer4 = nn.Sequential(*effnet.blocks[5:7])
+    official.pretrained.layer2[0][0].conv_dw.stride = (1, 1)
+    official.pretrained.layer3[0][0].conv_dw.stride = (1, 1)
+    aspp = nn.Module()
+    for d in (1, 2, 3, 4):
+        branch = nn.Sequential(nn.Conv2d(320, 80, 3, padding=d, dilation=d), nn.BatchNorm2d(80), nn.ReLU())
+        setattr(aspp, f"aspp_d{d}", branch)
+    official.aspp = nn.Sequential(aspp)
+    official.heatmap_outputs_res1 = nn.Sequential(nn.Conv2d(320, num_landmarks, 1))
+
+    def forward(images):
+        x = images
+        for layer in (official.pretrained.layer1, official.pretrained.layer2, official.pretrained.layer3,
+                      official.pretrained.layer4):  # fmt: skip
+            x = layer(x)
+        x = torch.cat([getattr(aspp, f"aspp_d{d}")(x) for d in (1, 2, 3, 4)], dim=1)
+        return official.heatmap_outputs_res1(x)
+
+    official.forward = forward
+    with torch.no_grad():
+        for module in official.modules():
+            if isinstance(module, nn.BatchNorm2d):
+                module.running_mean.uniform_(-0.2, 0.2)
+                module.running_var.uniform_(0.5, 1.5)
+    return official.eval()

@@ -12,6 +12,7 @@ import pytest
 import timm
 import torch
 import torch.nn.functional as F
+from conftest import official_efficientnet_sld
 from torch import nn
 
 from sldstar.models import (
@@ -215,46 +216,9 @@ def test_official_surgery_receptive_field():
     assert int(cols.max() - cols.min()) + 1 == expected
 
 
-def _official_efficientnet_sld(num_landmarks: int) -> nn.Module:
-    """The official EfficientNetSLD at ds = 8, rebuilt from spec 5.1/5.2: timm's full tf_efficientnet_lite0
-    grouped into layer1..4 (layer1.2 is geffnet's separate ReLU6, here folded into timm's bn1), the stride of
-    layer2[0][0] and layer3[0][0] ``conv_dw`` set to 1, and the aspp_d1..d4 head."""
-    effnet = timm.create_model("tf_efficientnet_lite0")
-    official = nn.Module()
-    official.pretrained = nn.Module()
-    official.pretrained.layer1 = nn.Sequential(effnet.conv_stem, effnet.bn1, nn.Identity(), *effnet.blocks[0:2])
-    official.pretrained.layer2 = nn.Sequential(*effnet.blocks[2:3])
-    official.pretrained.layer3 = nn.Sequential(*effnet.blocks[3:5])
-    official.pretrained.layer4 = nn.Sequential(*effnet.blocks[5:7])
-    official.pretrained.layer2[0][0].conv_dw.stride = (1, 1)
-    official.pretrained.layer3[0][0].conv_dw.stride = (1, 1)
-    aspp = nn.Module()
-    for d in (1, 2, 3, 4):
-        branch = nn.Sequential(nn.Conv2d(320, 80, 3, padding=d, dilation=d), nn.BatchNorm2d(80), nn.ReLU())
-        setattr(aspp, f"aspp_d{d}", branch)
-    official.aspp = nn.Sequential(aspp)
-    official.heatmap_outputs_res1 = nn.Sequential(nn.Conv2d(320, num_landmarks, 1))
-
-    def forward(images):
-        x = images
-        for layer in (official.pretrained.layer1, official.pretrained.layer2, official.pretrained.layer3,
-                      official.pretrained.layer4):  # fmt: skip
-            x = layer(x)
-        x = torch.cat([getattr(aspp, f"aspp_d{d}")(x) for d in (1, 2, 3, 4)], dim=1)
-        return official.heatmap_outputs_res1(x)
-
-    official.forward = forward
-    with torch.no_grad():  # non-trivial BN statistics, so that a swapped BN would show
-        for module in official.modules():
-            if isinstance(module, nn.BatchNorm2d):
-                module.running_mean.uniform_(-0.2, 0.2)
-                module.running_var.uniform_(0.5, 1.5)
-    return official.eval()
-
-
 def test_official_checkpoint_loads_and_matches_the_official_network():
     torch.manual_seed(0)
-    official = _official_efficientnet_sld(num_landmarks=6)
+    official = official_efficientnet_sld(num_landmarks=6)
     state = official.state_dict()
     assert "aspp.0.aspp_d3.1.running_var" in state and "pretrained.layer1.4.1.conv_pwl.weight" in state
     model = SLDStar(num_landmarks=6).eval()

@@ -18,6 +18,7 @@ from sldstar.models.detectors import (
     build_detector,
     convert_official_state_dict,
     count_parameters,
+    to_official_state_dict,
 )
 from sldstar.models.heads import DilatedHead, HeatmapOutput, UpsamplingHead
 
@@ -40,4 +41,5 @@ __all__ = [
     "build_detector",
     "convert_official_state_dict",
     "count_parameters",
+    "to_official_state_dict",
 ]

@@ -164,9 +164,9 @@ class SLDStar(_Detector):
 class SLDPublic(SLDStar):
     """The public SLD of the official repository's branch main (``EfficientNetSLD`` with its default
     ``output_downsample=4``): SLD*'s network with the stride surgery on layer4 too (every stage after layer1 at
-    1/4), so heatmaps at 1/4 (88 x 160 for a 640 x 352 image; the same parameters as SLD*). Its training and inference recipe (8 + 8
-    patches, sigma 20/4, raw peak > 0.1, the square 17-cell window, weights v, 10 RANSAC iterations) is the
-    ``architecture=sld_public`` config group."""
+    1/4), so heatmaps at 1/4 (88 x 160 for a 640 x 352 image; the same parameters as SLD*). Its training and
+    inference recipe (8 + 8 patches, sigma 20/4, raw peak > 0.1, the square 17-cell window, weights v, 10 RANSAC
+    iterations) is the ``architecture=sld_public`` config group."""
 
     architecture = "sld_public"
 
@@ -381,4 +381,31 @@ def convert_official_state_dict(state_dict: Mapping[str, torch.Tensor]) -> dict[
             converted[new] = value
     if unknown:
         raise ModelConfigError(f"not an official EfficientNetSLD (ds 4 or 8) state_dict; unknown keys: {unknown[:8]}")
+    return converted
+
+
+_OUR_BRANCH = re.compile(r"^head\.branches\.(\d+)\.(.*)$")
+
+
+def to_official_state_dict(state_dict: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The inverse of :func:`convert_official_state_dict`: an ``SLDStar(backbone="tf_efficientnet_lite0",
+    dilations=(1, 2, 3, 4))`` state_dict under the official ``EfficientNetSLD`` keys (what the official code's
+    ``cnn.load_state_dict(torch.load(...))`` reads). Any other key raises ModelConfigError."""
+    converted = {}
+    unknown = []
+    for key, value in state_dict.items():
+        new = None
+        for old_prefix, new_prefix in _OFFICIAL_PREFIXES:
+            if key.startswith(new_prefix):
+                new = old_prefix + key[len(new_prefix) :]
+                break
+        if new is None and (match := _OUR_BRANCH.match(key)):
+            new = f"aspp.0.aspp_d{int(match.group(1)) + 1}.{match.group(2)}"
+        if new is None:
+            unknown.append(key)
+        else:
+            converted[new] = value
+    if unknown:
+        raise ModelConfigError(f"not an SLDStar (tf_efficientnet_lite0) state_dict the official layout can hold; "
+                               f"keys without an official name: {unknown[:8]}")
     return converted
