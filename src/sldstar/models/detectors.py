@@ -116,12 +116,13 @@ class SLDStar(_Detector):
     """
 
     architecture = "sldstar"
+    default_output_stride = 8  # what output_stride=None means (SLDPublic: 4)
 
     def __init__(
         self,
         num_landmarks: int,
         backbone: str = "tf_efficientnet_lite0",
-        output_stride: int = 8,
+        output_stride: int | None = None,
         branch_channels: int = 80,
         dilations: Sequence[int] = (1, 2, 3, 4),
         pretrained: str | bool = "none",
@@ -133,6 +134,7 @@ class SLDStar(_Detector):
         super().__init__()
         self.num_landmarks = _positive_int(num_landmarks, "num_landmarks")
         dilations = as_dilations(dilations)
+        output_stride = self.heatmap_stride(output_stride)
         self._remember_config(
             dict(
                 num_landmarks=num_landmarks, backbone=backbone, output_stride=output_stride,
@@ -151,10 +153,10 @@ class SLDStar(_Detector):
         self.output = HeatmapOutput(self.head.out_channels, self.num_landmarks, output_activation)
         self.output_stride = self.heatmap_stride(self.backbone.output_stride)
 
-    @staticmethod
-    def heatmap_stride(output_stride: int = 8, **_) -> int:
+    @classmethod
+    def heatmap_stride(cls, output_stride: int | None = None, **_) -> int:
         """Stride of the returned heatmaps for these constructor arguments: the backbone's (no upsampling)."""
-        return int(output_stride)
+        return int(cls.default_output_stride if output_stride is None else output_stride)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         _check_images(images)
@@ -169,29 +171,7 @@ class SLDPublic(SLDStar):
     iterations) is the ``architecture=sld_public`` config group."""
 
     architecture = "sld_public"
-
-    def __init__(
-        self,
-        num_landmarks: int,
-        backbone: str = "tf_efficientnet_lite0",
-        output_stride: int = 4,
-        branch_channels: int = 80,
-        dilations: Sequence[int] = (1, 2, 3, 4),
-        pretrained: str | bool = "none",
-        stride_mode: str = "surgery",
-        normalize_input: str = "none",
-        pretrained_file: str | None = None,
-        output_activation: str = "none",
-    ):  # SLD*'s arguments, only output_stride's default differs (build_detector checks names by this signature)
-        super().__init__(
-            num_landmarks, backbone=backbone, output_stride=output_stride, branch_channels=branch_channels,
-            dilations=dilations, pretrained=pretrained, stride_mode=stride_mode, normalize_input=normalize_input,
-            pretrained_file=pretrained_file, output_activation=output_activation,
-        )  # fmt: skip
-
-    @staticmethod
-    def heatmap_stride(output_stride: int = 4, **_) -> int:
-        return int(output_stride)
+    default_output_stride = 4
 
 
 class SLD(_Detector):
