@@ -71,11 +71,14 @@ def test_prepare_aligns_and_fuses_half_resolution_depth_like_full_resolution(tin
                                                             interpolation=cv2.INTER_AREA))
     assert np.load(next(half.depth_dir.glob("*.npy"))).shape == (full.frames[0].height // 2,
                                                                   full.frames[0].width // 2)
-    _, source_full, _ = mesh_stage(full, scene_cfg, progress=False)
+    mesh_full, source_full, _ = mesh_stage(full, scene_cfg, progress=False)
     mesh_half, source_half, _ = mesh_stage(half, scene_cfg, progress=False)
     kept_full = np.isfinite(source_full.scale) & (source_full.scale > 0)
-    report = json.loads(next((half.scene_dir / "mesh").glob("alignment-*.json")).read_text())
-    full_report = json.loads(next((full.scene_dir / "mesh").glob("alignment-*.json")).read_text())
+
+    def alignment_report(mesh_path):  # mesh/mesh-<hash>.ply beside mesh/alignment-<hash>.json
+        return json.loads(mesh_path.with_name(mesh_path.stem.replace("mesh-", "alignment-") + ".json").read_text())
+
+    report, full_report = alignment_report(mesh_half), alignment_report(mesh_full)
     assert abs(report["images_kept"] - full_report["images_kept"]) <= 1 and report["images_kept"] > 0
     both = kept_full & np.isfinite(source_half.scale)
     assert both.sum() >= 0.9 * kept_full.sum()
