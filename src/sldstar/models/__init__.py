@@ -13,10 +13,12 @@ from sldstar.models.detectors import (
     NORMALIZE_MODES,
     SLD,
     InputNormalization,
+    SLDPublic,
     SLDStar,
     build_detector,
     convert_official_state_dict,
     count_parameters,
+    to_official_state_dict,
 )
 from sldstar.models.heads import DilatedHead, HeatmapOutput, UpsamplingHead
 
@@ -31,6 +33,7 @@ __all__ = [
     "InputNormalization",
     "ModelConfigError",
     "PretrainedWeightsUnavailableError",
+    "SLDPublic",
     "SLDStar",
     "UnknownBackboneError",
     "UpsamplingHead",
@@ -38,4 +41,5 @@ __all__ = [
     "build_detector",
     "convert_official_state_dict",
     "count_parameters",
+    "to_official_state_dict",
 ]

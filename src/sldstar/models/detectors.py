@@ -7,7 +7,8 @@ pixel (i, j) is the input pixel (s * j, s * i) as the official code maps it (spe
 
 - ``SLDStar`` (spec 5): EfficientNet-Lite0, stride surgery to 1/8 (320 ch), 4 x 80 dilated branches, a 1x1
   conv to L maps, no upsampling. 2,958,848 + 922,560 + 321 L parameters (3,921,533 for L = 125).
-  ``SLDStar(output_stride=4)`` is the public EfficientNet "SLD" of the [main] branch (spec 11).
+  ``SLDPublic`` (architecture ``sld_public``) is that network at 4x output stride: the public EfficientNet "SLD"
+  of the official repository's branch main (the paper's Table 4 row "SLD (public, 300)").
 - ``SLD`` (paper sec. 3): ResNet-18 features at 1/4 with 512 channels, 4 x 128 dilated branches, a 1x1 conv to
   low-resolution heatmaps at 1/4, then a learned transposed-conv upsampling to 1/2; ``output_stride`` = 2.
 """
@@ -115,12 +116,13 @@ class SLDStar(_Detector):
     """
 
     architecture = "sldstar"
+    default_output_stride = 8  # what output_stride=None means (SLDPublic: 4)
 
     def __init__(
         self,
         num_landmarks: int,
         backbone: str = "tf_efficientnet_lite0",
-        output_stride: int = 8,
+        output_stride: int | None = None,
         branch_channels: int = 80,
         dilations: Sequence[int] = (1, 2, 3, 4),
         pretrained: str | bool = "none",
@@ -132,6 +134,7 @@ class SLDStar(_Detector):
         super().__init__()
         self.num_landmarks = _positive_int(num_landmarks, "num_landmarks")
         dilations = as_dilations(dilations)
+        output_stride = self.heatmap_stride(output_stride)
         self._remember_config(
             dict(
                 num_landmarks=num_landmarks, backbone=backbone, output_stride=output_stride,
@@ -150,14 +153,25 @@ class SLDStar(_Detector):
         self.output = HeatmapOutput(self.head.out_channels, self.num_landmarks, output_activation)
         self.output_stride = self.heatmap_stride(self.backbone.output_stride)
 
-    @staticmethod
-    def heatmap_stride(output_stride: int = 8, **_) -> int:
+    @classmethod
+    def heatmap_stride(cls, output_stride: int | None = None, **_) -> int:
         """Stride of the returned heatmaps for these constructor arguments: the backbone's (no upsampling)."""
-        return int(output_stride)
+        return int(cls.default_output_stride if output_stride is None else output_stride)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         _check_images(images)
         return self.output(self.head(self.backbone(self.normalize(images))))
+
+
+class SLDPublic(SLDStar):
+    """The public SLD of the official repository's branch main (``EfficientNetSLD`` with its default
+    ``output_downsample=4``): SLD*'s network with the stride surgery on layer4 too (every stage after layer1 at
+    1/4), so heatmaps at 1/4 (88 x 160 for a 640 x 352 image; the same parameters as SLD*). Its training and
+    inference recipe (8 + 8 patches, sigma 20/4, raw peak > 0.1, the square 17-cell window, weights v, 10 RANSAC
+    iterations) is the ``architecture=sld_public`` config group."""
+
+    architecture = "sld_public"
+    default_output_stride = 4
 
 
 class SLD(_Detector):
@@ -261,10 +275,10 @@ class SLD(_Detector):
         return self.forward_multiscale(images)[self.output_stride]
 
 
-DETECTORS: dict[str, type[_Detector]] = {"sldstar": SLDStar, "sld": SLD}
+DETECTORS: dict[str, type[_Detector]] = {"sldstar": SLDStar, "sld_public": SLDPublic, "sld": SLD}
 
 
-def build_detector(architecture: str = "sldstar", **kwargs) -> SLDStar | SLD:
+def build_detector(architecture: str = "sldstar", **kwargs) -> SLDStar | SLDPublic | SLD:
     """Build a detector from plain hyper-parameters: ``build_detector("sldstar", num_landmarks=125, ...)``.
 
     ``build_detector(**model.config)`` rebuilds the same network. Unknown architectures or arguments raise
@@ -347,4 +361,31 @@ def convert_official_state_dict(state_dict: Mapping[str, torch.Tensor]) -> dict[
             converted[new] = value
     if unknown:
         raise ModelConfigError(f"not an official EfficientNetSLD (ds 4 or 8) state_dict; unknown keys: {unknown[:8]}")
+    return converted
+
+
+_OUR_BRANCH = re.compile(r"^head\.branches\.(\d+)\.(.*)$")
+
+
+def to_official_state_dict(state_dict: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The inverse of :func:`convert_official_state_dict`: an ``SLDStar(backbone="tf_efficientnet_lite0",
+    dilations=(1, 2, 3, 4))`` state_dict under the official ``EfficientNetSLD`` keys (what the official code's
+    ``cnn.load_state_dict(torch.load(...))`` reads). Any other key raises ModelConfigError."""
+    converted = {}
+    unknown = []
+    for key, value in state_dict.items():
+        new = None
+        for old_prefix, new_prefix in _OFFICIAL_PREFIXES:
+            if key.startswith(new_prefix):
+                new = old_prefix + key[len(new_prefix) :]
+                break
+        if new is None and (match := _OUR_BRANCH.match(key)):
+            new = f"aspp.0.aspp_d{int(match.group(1)) + 1}.{match.group(2)}"
+        if new is None:
+            unknown.append(key)
+        else:
+            converted[new] = value
+    if unknown:
+        raise ModelConfigError(f"not an SLDStar (tf_efficientnet_lite0) state_dict the official layout can hold; "
+                               f"keys without an official name: {unknown[:8]}")
     return converted

@@ -49,6 +49,7 @@ from sldstar.scene.indoor6 import (
     read_visibility,
     session_of,
 )
+from sldstar.visibility.depth_alignment import depth_at_image_size
 
 log = logging.getLogger(__name__)
 
@@ -221,7 +222,10 @@ def landmark_stage(scene: Indoor6Scene, scene_cfg: dict, inputs: SceneInputs | N
 
 @dataclass
 class DepthSource:
-    """Metric depth of a frame: the monocular map through the fitted affine map (a * d + b)."""
+    """Metric depth of a frame: the monocular map through the fitted affine map (a * d + b), at the image's
+    resolution (a depth map of another size is resampled to it, or rejected naming the file: depth_at_image_size).
+    A frame without an alignment (no fit: NaN scale) has no metric depth: ``metric`` returns None, which every
+    consumer (TSDF fusion, the sfm_depth labels) reads as "no depth file"."""
 
     scene: Indoor6Scene
     files: list[Path | None]
@@ -231,9 +235,12 @@ class DepthSource:
     def raw(self, j: int) -> np.ndarray:
         if self.files[j] is None:
             raise FileNotFoundError(f"no depth map for {self.scene.image_names[j]} in {self.scene.depth_dir}")
-        return read_depth(self.files[j])
+        frame = self.scene.frames[j]
+        return depth_at_image_size(read_depth(self.files[j]), frame.width, frame.height, str(self.files[j]))
 
-    def metric(self, j: int) -> np.ndarray:
+    def metric(self, j: int) -> np.ndarray | None:
+        if not (np.isfinite(self.scale[j]) and np.isfinite(self.shift[j])):
+            return None
         d = self.raw(j)
         out = self.scale[j] * d + self.shift[j]
         out[~np.isfinite(d) | (d <= 0) | (out <= 0)] = 0.0  # 0 = no depth for TSDF / lookups
