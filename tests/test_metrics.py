@@ -147,3 +147,22 @@ def test_every_metric_key_is_documented():
     assert len(set(METRIC_KEYS)) == len(METRIC_KEYS)
     for key in METRIC_KEYS:
         assert f"\n{key} " in metrics_module.__doc__, key
+
+
+def test_detection_metrics_split_the_detections_by_what_their_landmark_truly_is():
+    """Visible, occluded (in view but hidden) and out of view: shares of all detections, and the pixel error of the
+    visible ones alone."""
+    from sldstar.evaluation.metrics import detection_metrics
+
+    K = np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])
+    cam = np.array([[0.0, 0.0, 2.0]] * 4)
+    gt = np.full((4, 2), 50.0)
+    det = gt + np.array([[1.0, 0.0], [3.0, 0.0], [40.0, 0.0], [30.0, 0.0]])
+    visible = np.array([True, True, False, False])
+    in_view = np.array([True, True, True, False])
+    m = detection_metrics(det, gt, cam, np.repeat(K[None], 4, 0), np.arange(4), np.array([4]), visible, in_view)
+    assert m["visible_share_of_detections"] == 0.5
+    assert m["occluded_share_of_detections"] == 0.25 and m["out_of_view_share_of_detections"] == 0.25
+    assert m["median_pixel_err_visible_px"] == 2.0 and m["median_pixel_err_px"] == 16.5
+    plain = detection_metrics(det, gt, cam, np.repeat(K[None], 4, 0), np.arange(4), np.array([4]))
+    assert np.isnan(plain["visible_share_of_detections"]) and np.isnan(plain["occluded_share_of_detections"])

@@ -34,6 +34,8 @@ num_detections                 total number of detections
 detections_per_image           mean number of detections per evaluated image
 visible_share_of_detections    fraction of the detections whose landmark is truly visible in the image
                                (unoccluded and in view; NaN when no visibility reference is given)
+occluded_share_of_detections   fraction whose landmark projects into the image but is hidden (or faces away)
+out_of_view_share_of_detections  fraction whose landmark projects outside the image or lies behind the camera
 median_pixel_err_visible_px    median pixel error over the detections of truly visible landmarks
 median_angular_err_visible_deg the same, angular
 =============================  ===========================================================================
@@ -65,6 +67,7 @@ LOCALIZATION_METRIC_KEYS = tuple(name for name, _, _ in RECALL_THRESHOLDS) + (
 DETECTION_METRIC_KEYS = (
     "median_pixel_err_px", "median_angular_err_deg", "median_pixel_err_px_first100",
     "median_angular_err_deg_first100", "num_detections", "detections_per_image", "visible_share_of_detections",
+    "occluded_share_of_detections", "out_of_view_share_of_detections",
     "median_pixel_err_visible_px", "median_angular_err_visible_deg")
 METRIC_KEYS = LOCALIZATION_METRIC_KEYS + DETECTION_METRIC_KEYS
 # Paper Table 1 reports the angular error of the first 100 landmarks separately.
@@ -178,7 +181,7 @@ def detection_errors(uv_det_D2, landmark_uv_gt_D2, landmark_cam_D3, K) -> tuple[
 
 
 def detection_metrics(uv_det_D2, landmark_uv_gt_D2, landmark_cam_D3, K, landmark_ids_D,
-                      detections_per_image_n, truly_visible_D=None) -> dict:
+                      detections_per_image_n, truly_visible_D=None, in_view_D=None) -> dict:
     """Median detection errors overall and for landmark ids < 100 (paper Table 1), detections per image.
 
     Args:
@@ -189,6 +192,8 @@ def detection_metrics(uv_det_D2, landmark_uv_gt_D2, landmark_cam_D3, K, landmark
             sum must be D.
         truly_visible_D (D,) bool, optional: whether each detection's landmark is truly visible in its image
             (e.g. the exact visibility of a synthetic scene); the ``*_visible*`` keys are NaN without it.
+        in_view_D (D,) bool, optional: whether each detection's landmark projects into its image in front of the
+            camera; with ``truly_visible_D`` it splits the false detections into occluded and out of view.
 
     Returns:
         A dict with the keys ``DETECTION_METRIC_KEYS``.
@@ -202,14 +207,19 @@ def detection_metrics(uv_det_D2, landmark_uv_gt_D2, landmark_cam_D3, K, landmark
         raise MetricsInputError(f"detections_per_image must be a non-empty 1-D array of counts summing to "
                                 f"{len(pixel)} detections, got shape {counts.shape}, sum {counts.sum()}")
     first = ids < FIRST_LANDMARKS
-    if truly_visible_D is None:
-        share = visible_pixel = visible_angular = float("nan")
-    else:
+    share = occluded = out_of_view = visible_pixel = visible_angular = float("nan")
+    if truly_visible_D is not None:
         visible = np.asarray(truly_visible_D, dtype=bool)
         if visible.shape != pixel.shape:
             raise MetricsInputError(f"truly_visible must have shape {pixel.shape}, got {visible.shape}")
         share = float(visible.mean()) if len(visible) else float("nan")
         visible_pixel, visible_angular = _median(pixel[visible]), _median(angular[visible])
+        if in_view_D is not None and len(visible):
+            in_view = np.asarray(in_view_D, dtype=bool)
+            if in_view.shape != pixel.shape:
+                raise MetricsInputError(f"in_view must have shape {pixel.shape}, got {in_view.shape}")
+            occluded = float((in_view & ~visible).mean())
+            out_of_view = float((~in_view).mean())
     return {
         "median_pixel_err_px": _median(pixel),
         "median_angular_err_deg": _median(angular),
@@ -218,6 +228,8 @@ def detection_metrics(uv_det_D2, landmark_uv_gt_D2, landmark_cam_D3, K, landmark
         "num_detections": len(pixel),
         "detections_per_image": float(counts.mean()),
         "visible_share_of_detections": share,
+        "occluded_share_of_detections": occluded,
+        "out_of_view_share_of_detections": out_of_view,
         "median_pixel_err_visible_px": visible_pixel,
         "median_angular_err_visible_deg": visible_angular,
     }

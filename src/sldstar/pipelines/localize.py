@@ -213,7 +213,7 @@ def evaluate_ensemble(run_dir, settings: EvaluationSettings | dict | None = None
     R_est, t_est = np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan)
     success = np.zeros(n, bool)
     num_det, num_inl, t_solve = np.zeros(n, int), np.zeros(n, int), np.zeros(n)
-    det_uv, det_gt_uv, det_cam, det_K, det_ids, det_visible = [], [], [], [], [], []
+    det_uv, det_gt_uv, det_cam, det_K, det_ids, det_visible, det_in_view = [], [], [], [], [], [], []
     for row, j in enumerate(frame_ids):
         frame = scene.frames[j]
         mask = pred["detected"][row]
@@ -225,7 +225,10 @@ def evaluate_ensemble(run_dir, settings: EvaluationSettings | dict | None = None
         success[row], num_inl[row] = res.success, res.num_inliers
         if res.success:
             R_est[row], t_est[row] = res.R, res.t
-        gt_uv, _ = project(xyz, frame.R, frame.t, pred["K"][row])
+        gt_uv, z = project(xyz, frame.R, frame.t, pred["K"][row])
+        width, height = ensemble.image_size
+        det_in_view.append((z > 0) & (gt_uv[:, 0] >= 0) & (gt_uv[:, 0] < width) & (gt_uv[:, 1] >= 0)
+                           & (gt_uv[:, 1] < height))
         det_uv.append(uv), det_gt_uv.append(gt_uv), det_ids.append(ids[mask])
         det_cam.append(xyz @ frame.R.T + frame.t), det_K.append(np.repeat(pred["K"][row][None], len(uv), 0))
         if truly_visible is not None:
@@ -235,7 +238,8 @@ def evaluate_ensemble(run_dir, settings: EvaluationSettings | dict | None = None
     metrics = localization_metrics(rot_err, trans_err)
     metrics.update(detection_metrics(np.concatenate(det_uv), np.concatenate(det_gt_uv), np.concatenate(det_cam),
                                      np.concatenate(det_K), np.concatenate(det_ids), num_det,
-                                     np.concatenate(det_visible) if truly_visible is not None else None))
+                                     np.concatenate(det_visible) if truly_visible is not None else None,
+                                     np.concatenate(det_in_view)))
     metrics["visible_landmarks_per_image"] = (float(truly_visible.sum(0).mean()) if truly_visible is not None
                                               else float("nan"))
     peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0

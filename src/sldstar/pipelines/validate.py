@@ -24,7 +24,7 @@ import typing
 from collections.abc import Callable
 from pathlib import Path
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, OmegaConf
 
 from sldstar.landmarks.partition import PARTITION_CRITERIA
 from sldstar.landmarks.selection import SelectionConfig
@@ -424,6 +424,13 @@ def _solver(c: _Checker, solver) -> None:
         c.add("solver.window", window, "an odd number of heatmap cells (the window is centred on the peak)")
 
 
+def _without_unset(values):
+    """``values`` without the keys whose value is OmegaConf's missing marker ``???`` (recursively)."""
+    if isinstance(values, dict):
+        return {k: _without_unset(v) for k, v in values.items() if v != MISSING}
+    return values
+
+
 def _paths(c: _Checker, paths) -> None:
     c.table("paths", paths, {"data_dir": text(), "models_dir": text(), "cache_dir": text()})
 
@@ -451,6 +458,10 @@ def validate_config(cfg: DictConfig | dict) -> None:
             cfg = OmegaConf.to_container(cfg, resolve=True)
         except Exception as err:  # noqa: BLE001 - an interpolation that cannot be resolved, named by OmegaConf
             raise ConfigError([f"cannot resolve the configuration: {err}"]) from err
+    if cfg.get("task") == "localize":
+        # localize.py's ??? keys are the run's own settings, filled (and checked) once the run is read
+        # (sldstar.localization.settings); only what the user set is checked here
+        cfg = _without_unset(cfg)
     schema = _top_level(cfg.get("task", "train"))
     c.table("", {k: v for k, v in cfg.items() if k in schema}, schema)
     groups: dict[str, Callable[[], None]] = {
