@@ -335,15 +335,15 @@ def test_a_truncated_predictions_cache_is_named_and_rebuilt(tiny_member, tmp_pat
     _, models, ens = tiny_member
     copy = tmp_path / "ens"
     shutil.copytree(ens, copy)
-    solver = {**dict(compose_config("train", []).solver), "detection_threshold": 0.0}
-    first = evaluate_ensemble(copy, solver_cfg=solver, out_dir=tmp_path / "a", progress=False)
+    solver = {"solver": {"detection_threshold": 0.0}}  # changes to the settings the tiny member was evaluated with
+    first = evaluate_ensemble(copy, solver, out_dir=tmp_path / "a", progress=False)
     assert first["predictions_cached"] is False
     (cache,) = (copy / "predictions").glob("*.npz")
     _truncate(cache)
     caplog.set_level("INFO", logger="sldstar")
-    again = evaluate_ensemble(copy, solver_cfg=solver, out_dir=tmp_path / "b", progress=False)
+    again = evaluate_ensemble(copy, solver, out_dir=tmp_path / "b", progress=False)
     assert again["predictions_cached"] is False and f"{cache}: cached detections" in _warnings(caplog)
-    third = evaluate_ensemble(copy, solver_cfg=solver, out_dir=tmp_path / "c", progress=False)
+    third = evaluate_ensemble(copy, solver, out_dir=tmp_path / "c", progress=False)
     assert third["predictions_cached"] is True and third["recall_5cm_5deg"] == first["recall_5cm_5deg"]
 
 

@@ -106,3 +106,25 @@ def test_detector_records_where_its_weights_came_from():
     model = SLDStar(num_landmarks=3, pretrained="imagenet", normalize_input="backbone")
     assert model.config["pretrained"] == "imagenet"
     assert torch.equal(model.normalize.mean.flatten(), torch.tensor(LITE0.mean))
+
+
+def test_a_checkpoint_remembers_its_imagenet_start_and_restores_without_the_weights(tmp_path, monkeypatch):
+    import lightning
+    import numpy as np
+
+    from sldstar.models.lightning_module import LandmarkDetectorModule
+
+    model = {"architecture": "sldstar", "backbone": "tf_efficientnet_lite0", "pretrained": "imagenet",
+             "branch_channels": 8, "normalize_input": "backbone"}
+    module = LandmarkDetectorModule(model=model, landmark_ids=[0, 1], landmarks_xyz=np.zeros((2, 3)),
+                                    image_size=(64, 64))
+    path = tmp_path / "member.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
+                "pytorch-lightning_version": lightning.__version__}, path)
+    # restoring must not read the packaged weights again (they are only an initialisation)
+    monkeypatch.setattr(pretrained_module.PackagedWeights, "path", lambda self: pytest.fail("weights read"))
+    restored = LandmarkDetectorModule.load_from_checkpoint(path, map_location="cpu")
+    assert restored.hparams.model["pretrained"] == "none"
+    assert restored.hparams.model["initialized_from_pretrained"] == "imagenet"
+    for key, value in module.state_dict().items():
+        assert torch.equal(value, restored.state_dict()[key]), key

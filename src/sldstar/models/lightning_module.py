@@ -60,7 +60,9 @@ class LandmarkDetectorModule(L.LightningModule):
                              "sets both)")
         # Pretrained weights are only an initialisation: a checkpoint carries the trained weights, so restoring it
         # must not try to fetch them again (offline machines).
-        initialized_from = pretrained_mode(model.get("pretrained", "none"), model.get("pretrained_file"))
+        # a restored checkpoint passes its saved hparams back: keep where its weights first came from
+        initialized_from = model.get("initialized_from_pretrained") or pretrained_mode(
+            model.get("pretrained", "none"), model.get("pretrained_file"))
         saved_model = {**dict(model), "pretrained": "none", "pretrained_file": None,
                        "initialized_from_pretrained": initialized_from}
         self.save_hyperparameters({"model": saved_model, "landmark_ids": landmark_ids, "landmarks_xyz": landmarks_xyz,
