@@ -174,6 +174,51 @@ class SLDPublic(SLDStar):
     default_output_stride = 4
 
 
+class SLDStarShared(SLDStar):
+    """A shared-backbone ensemble: one SLD* backbone, ``num_heads`` SLD* heads (DilatedHead + 1x1 output) of
+    ``num_landmarks / num_heads`` landmarks each, trained together as one network (``model=sldstar_shared``).
+
+    The alternative to ``num_heads`` independent SLD* networks: head k detects the k-th contiguous block of the
+    channels, which the training pipeline fills with part k of the partition (sldstar.pipelines.train), so the
+    heads' parts are the independent members' parts. Every training patch is labelled for all parts, so every head
+    learns from every batch; the backbone runs once per image instead of once per part.
+
+    forward(images (B, 3, H, W) float in [0, 1]) -> heatmaps (B, num_landmarks, ceil(H / 8), ceil(W / 8)), the
+    heads' maps concatenated in head order. Attributes as SLDStar, plus ``heads`` (ModuleList of DilatedHead),
+    ``outputs`` (ModuleList of HeatmapOutput) and ``head_sizes``.
+    """
+
+    architecture = "sldstar_shared"
+
+    def __init__(self, num_landmarks: int, num_heads: int = 1, backbone: str = "tf_efficientnet_lite0",
+                 output_stride: int | None = None, branch_channels: int = 80, dilations: Sequence[int] = (1, 2, 3, 4),
+                 pretrained: str | bool = "none", stride_mode: str = "surgery", normalize_input: str = "none",
+                 pretrained_file: str | None = None, output_activation: str = "none"):
+        num_heads = _positive_int(num_heads, "num_heads")
+        if _positive_int(num_landmarks, "num_landmarks") % num_heads:
+            raise ModelConfigError(f"sldstar_shared: num_landmarks={num_landmarks} is not a multiple of "
+                                   f"num_heads={num_heads} (each head detects one part of equal size)")
+        super().__init__(num_landmarks, backbone=backbone, output_stride=output_stride,
+                         branch_channels=branch_channels, dilations=dilations, pretrained=pretrained,
+                         stride_mode=stride_mode, normalize_input=normalize_input, pretrained_file=pretrained_file,
+                         output_activation=output_activation)
+        self._config["num_heads"] = num_heads
+        self.head_sizes = [num_landmarks // num_heads] * num_heads
+        dilations = as_dilations(dilations)
+        # SLDStar's single head and output are replaced by one per part (each built as SLDStar builds its own).
+        del self.head, self.output
+        self.heads = nn.ModuleList(DilatedHead(self.backbone.out_channels, branch_channels, dilations)
+                                   for _ in range(num_heads))
+        self.outputs = nn.ModuleList(HeatmapOutput(head.out_channels, size, output_activation)
+                                     for head, size in zip(self.heads, self.head_sizes, strict=True))
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        _check_images(images)
+        features = self.backbone(self.normalize(images))
+        return torch.cat([output(head(features)) for head, output in zip(self.heads, self.outputs, strict=True)],
+                         dim=1)
+
+
 class SLD(_Detector):
     """The SLD baseline (paper sec. 3, spec 11): features at 1/4 -> dilated head -> 1x1 conv -> low-res
     heatmaps at 1/4 -> learned x2 upsampling (UpsamplingHead) -> heatmaps at 1/2.
@@ -275,10 +320,11 @@ class SLD(_Detector):
         return self.forward_multiscale(images)[self.output_stride]
 
 
-DETECTORS: dict[str, type[_Detector]] = {"sldstar": SLDStar, "sld_public": SLDPublic, "sld": SLD}
+DETECTORS: dict[str, type[_Detector]] = {"sldstar": SLDStar, "sld_public": SLDPublic,
+                                           "sldstar_shared": SLDStarShared, "sld": SLD}
 
 
-def build_detector(architecture: str = "sldstar", **kwargs) -> SLDStar | SLDPublic | SLD:
+def build_detector(architecture: str = "sldstar", **kwargs) -> SLDStar | SLDPublic | SLDStarShared | SLD:
     """Build a detector from plain hyper-parameters: ``build_detector("sldstar", num_landmarks=125, ...)``.
 
     ``build_detector(**model.config)`` rebuilds the same network. Unknown architectures or arguments raise

@@ -21,7 +21,7 @@ from sldstar.data.datamodule import LandmarkDataModule
 from sldstar.io_utils import atomic_write_text
 from sldstar.landmarks.partition import part_coverage, partition_landmarks
 from sldstar.localization.settings import EvaluationSettings
-from sldstar.models.detectors import heatmap_stride
+from sldstar.models.detectors import SLDStarShared, heatmap_stride
 from sldstar.models.lightning_module import LandmarkDetectorModule
 from sldstar.models.precision import resolve_precision
 from sldstar.pipelines.artifacts import plain_config as _plain
@@ -126,6 +126,15 @@ def fit_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarray,
     return best
 
 
+def member_parts(cfg: DictConfig, parts: list[np.ndarray]) -> list[np.ndarray]:
+    """The landmark ids of each network to train: one network per part, or with a shared-backbone model
+    (``model=sldstar_shared``: one head per part) a single network of all parts in part order, so that its head k
+    detects part k."""
+    if cfg.model.architecture == SLDStarShared.architecture:
+        return [np.concatenate(parts)]
+    return parts
+
+
 def _reached_the_end(trainer) -> bool:
     """Whether training ran to max_epochs (or max_steps), i.e. was not cut short."""
     if trainer.max_steps is not None and trainer.max_steps > 0 and trainer.global_step >= trainer.max_steps:
@@ -150,7 +159,8 @@ def run(cfg: DictConfig):
                          f"{prepared.num_landmarks}; raise scene.num_landmarks")
     landmarks = prepared.landmarks
     visibility = prepared.visibility(cfg.visibility.source)
-    parts = partition_landmarks(landmarks[: a * b], b, cfg.partition.criterion, seed=cfg.partition.seed)
+    parts = member_parts(cfg, partition_landmarks(landmarks[: a * b], b, cfg.partition.criterion,
+                                                  seed=cfg.partition.seed))
     coverage = part_coverage(visibility, parts, prepared.scene.split_indices("train"))
     log.info("partition %s: training images that see any of a member's landmarks: %s", cfg.partition.criterion,
              ", ".join(f"{100 * c:.0f} %" for c in coverage))
@@ -162,10 +172,10 @@ def run(cfg: DictConfig):
     settings.write(out_dir)
     settings.write(run_dir)
     atomic_write_text(run_dir / ENSEMBLE_POINTER, f"{out_dir}\n")
-    members = range(b) if cfg.ensemble.member is None else [int(cfg.ensemble.member)]
+    members = range(len(parts)) if cfg.ensemble.member is None else [int(cfg.ensemble.member)]
     for k in members:
-        if not 0 <= k < b:
-            raise ValueError(f"ensemble.member={k} is out of range for {b} members")
+        if not 0 <= k < len(parts):
+            raise ValueError(f"ensemble.member={k} is out of range for {len(parts)} members")
     # members another job is training right now (shared with its ensemble) come last: by then they are done
     deferred = [k for k in members
                 if train_member(cfg, prepared, visibility, k, np.asarray(parts[k]), out_dir, run_dir,
@@ -174,7 +184,7 @@ def run(cfg: DictConfig):
         train_member(cfg, prepared, visibility, k, np.asarray(parts[k]), out_dir, run_dir)
     if not cfg.evaluate:
         return None
-    if not members_finished(out_dir, b):
+    if not members_finished(out_dir, len(parts)):
         log.info("ensemble not complete yet (%s); evaluation left to the job that finishes last", out_dir)
         return None
     # The ensemble-level run: grouped with its members, holds the test metrics.
