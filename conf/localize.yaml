@@ -36,6 +36,9 @@ solver:                 # the keys of conf/solver/prosac.yaml (tests/test_evalua
   official_cos_tolerance: ???
   official_huber_scale: ???
 device: auto            # auto: cuda if available, else cpu (not a setting of the result)
+runtime: torch          # torch (eager) | onnxruntime | openvino: who runs the networks (CPU; each member exported
+                        # once, docs/speed.md); like device, an execution choice, not a setting of the run
+inference_precision: float32  # float32 | bfloat16 (torch, openvino) | int8 (onnxruntime, openvino)
 task: localize
 hydra:
   job:

@@ -31,6 +31,8 @@ resume: true            # a member with a finished checkpoint is skipped, an int
 ensemble:                # its size (name, landmarks_per_member, num_members) comes from the ensemble group
   member: null          # null: train every member in this job; k: train member k only (spread over a launcher)
   inference: sequential # sequential (low memory) | batched (all members as one computation)
+  runtime: torch        # torch (eager) | onnxruntime | openvino: who runs the networks (exported once per member)
+  inference_precision: float32  # float32 | bfloat16 (torch, openvino) | int8 (onnxruntime, openvino); docs/speed.md
 prepare:
   sources: [mesh, sfm, sfm_depth]   # visibility sources prepare computes (train needs only visibility.source)
   label_quality: true               # synthetic scenes: precision/recall of each source vs the ground truth

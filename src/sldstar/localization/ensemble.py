@@ -6,6 +6,10 @@ Two execution modes (config ``ensemble.inference`` / ``localize.inference``):
 - ``batched``: all members as one computation. Their parameters are stacked with ``torch.func.stack_module_state``
   and the network is evaluated under ``torch.vmap`` over the member axis, so B images x b members run in one call.
   Outputs equal the sequential ones (tested).
+
+Who runs a member's network (config ``ensemble.runtime`` / ``localize.runtime``, with ``inference_precision``):
+eager PyTorch (``torch``, the default) or an exported graph run by ONNX Runtime or OpenVINO on the CPU, each member
+exported once into its folder (sldstar.localization.runtime). ``batched`` is a PyTorch float32 mode.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from sldstar.localization import runtime as runtimes
 from sldstar.localization.detections import DetectionConfig, extract_detections
 
 INFERENCE_MODES = ("sequential", "batched")
@@ -40,13 +45,23 @@ class EnsembleDetections:
 class Ensemble:
     """The trained members of one ensemble folder (see sldstar.pipelines.train), in evaluation mode."""
 
-    def __init__(self, members: list, device: str | torch.device = "cpu"):
+    def __init__(self, members: list, device: str | torch.device = "cpu", runners: list | None = None,
+                 runtime: str = "torch", precision: str = "float32"):
+        """``runners``: one callable per member (sldstar.localization.runtime.Runner) that runs its network with
+        ``runtime`` at ``precision``; None runs the members themselves (eager PyTorch, float32)."""
         from sldstar.models.lightning_module import LandmarkDetectorModule  # noqa: F401 (type)
 
         if not members:
             raise ValueError("an ensemble needs at least one member")
+        runtimes.check_runtime(runtime, precision)
         self.device = torch.device(device)
+        if runtime != "torch" and self.device.type != "cpu":
+            raise ValueError(f"runtime={runtime} runs on the CPU; use device=cpu (or runtime=torch on {device})")
         self.members = [m.to(self.device).eval() for m in members]
+        self.runtime, self.precision = runtime, precision
+        self.runners = list(runners) if runners is not None else list(self.members)
+        if len(self.runners) != len(self.members):
+            raise ValueError(f"{len(self.runners)} runners for {len(self.members)} members")
         strides = {m.output_stride for m in self.members}
         sizes = {tuple(m.hparams.image_size) for m in self.members}
         if len(strides) != 1 or len(sizes) != 1:
@@ -60,7 +75,10 @@ class Ensemble:
         self._stacked = None
 
     @classmethod
-    def from_dir(cls, ensemble_dir: str | Path, device="cpu") -> Ensemble:
+    def from_dir(cls, ensemble_dir: str | Path, device="cpu", runtime: str = "torch",
+                 precision: str = "float32") -> Ensemble:
+        """The members of an ensemble folder; with an exported ``runtime`` (or a precision other than float32) each
+        member is exported on first use and run from its export (sldstar.localization.runtime)."""
         from sldstar.models.lightning_module import load_detector
 
         ensemble_dir = Path(ensemble_dir)
@@ -74,8 +92,22 @@ class Ensemble:
             ckpt = ensemble_dir / entry["checkpoint"]
             if not ckpt.is_file():
                 raise FileNotFoundError(f"{ckpt}: member {entry['member']} has no checkpoint (not trained yet?)")
-            members.append(load_detector(ckpt))
-        return cls(members, device)
+            members.append(load_detector(ckpt).eval())
+        runtimes.check_runtime(runtime, precision)
+        runners = None
+        if (runtime, precision) != ("torch", "float32"):
+            calibration, calibration_key = None, None
+            if precision == "int8":
+                calibration, calibration_key = runtimes.ensemble_calibration(manifest, members[0].hparams.image_size)
+            runners = [runtimes.member_runner(m, ensemble_dir / entry["checkpoint"], m.hparams.image_size, runtime,
+                                              precision, calibration, calibration_key)
+                       for m, entry in zip(members, manifest["members"], strict=True)]
+        return cls(members, device, runners, runtime, precision)
+
+    @property
+    def export_files(self) -> list[Path]:
+        """The exported files the runners read (empty for runtime=torch)."""
+        return [] if self.runtime == "torch" else [f for r in self.runners for f in getattr(r, "files", [])]
 
     @property
     def checkpoint_bytes(self) -> int:
@@ -88,8 +120,11 @@ class Ensemble:
         """Heatmaps of every member: list of (B, L_k, h, w)."""
         images = images_B3HW.to(self.device)
         if mode == "sequential":
-            return [m(images) for m in self.members]
+            return [run(images) for run in self.runners]
         if mode == "batched":
+            if (self.runtime, self.precision) != ("torch", "float32"):
+                raise ValueError(f"inference=batched is a PyTorch float32 mode; runtime={self.runtime} at "
+                                 f"{self.precision} runs the members sequentially (inference=sequential)")
             return list(self._batched_forward(images))
         raise ValueError(f"unknown inference mode {mode!r}; expected one of {INFERENCE_MODES}")
 

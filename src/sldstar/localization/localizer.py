@@ -2,6 +2,7 @@
 
     from sldstar.localization.localizer import Localizer
     loc = Localizer.from_run("outputs/train/2026-12-13_15-00-00")     # or an ensemble folder
+    loc = Localizer.from_run(run, runtime="openvino", precision="int8")  # exported networks (runtime.py)
     result = loc.localize(image_rgb_uint8, K)                            # K of that image, in its pixels
     result.R, result.t, result.success, result.inliers, result.timings
     loc.draw(image, K, result, "detections.png")                        # the paper's Fig. 6
@@ -114,11 +115,14 @@ class Localizer:
         self.inference = inference
 
     @classmethod
-    def from_run(cls, run_dir: str | Path, device: str = "cpu", **overrides) -> Localizer:
+    def from_run(cls, run_dir: str | Path, device: str = "cpu", runtime: str = "torch", precision: str = "float32",
+                 **overrides) -> Localizer:
         """The ensemble of a run, training run or ensemble folder with the settings it was evaluated with
         (sldstar.localization.settings). ``overrides`` replace single settings: ``detection_threshold``,
         ``window``, ``detection_method``, ``inference``, and ``solver`` (a SolverConfig replaces the run's
-        solver, a dict of SolverConfig fields changes those fields only)."""
+        solver, a dict of SolverConfig fields changes those fields only). ``runtime`` / ``precision``: who
+        runs the networks (torch | onnxruntime | openvino; float32 | bfloat16 | int8, sldstar.localization.runtime);
+        an exported runtime exports each member once, on first use."""
         from sldstar.pipelines.localize import find_ensemble_dir
 
         unknown = sorted(set(overrides) - {"solver", "detection_threshold", "window", "detection_method",
@@ -131,7 +135,7 @@ class Localizer:
         kwargs = {"solver": solver if isinstance(solver, SolverConfig) else settings.solver,
                   "detection_threshold": settings.detection.threshold, "window": settings.detection.window,
                   "detection_method": settings.detection.method, "inference": settings.inference, **overrides}
-        return cls(Ensemble.from_dir(find_ensemble_dir(run_dir), device), **kwargs)
+        return cls(Ensemble.from_dir(find_ensemble_dir(run_dir), device, runtime, precision), **kwargs)
 
     def check_image(self, image) -> np.ndarray:
         """The image as uint8 (H, W, 3), converted where that is unambiguous (see :meth:`localize`)."""

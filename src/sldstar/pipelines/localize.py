@@ -13,7 +13,8 @@ Outputs in the output folder (the Hydra run dir):
   includes resizing to the network input) and ``time_per_image_s`` (median of their per-image sum),
   ``model_size_mb`` (fp32 weights of all members), ``checkpoint_size_mb`` (files on disk), ``peak_memory_mb``,
   ``predictions_cached``, ``timed_images`` (the images the times are medians over: all, or RETIME_IMAGES for
-  cached detections), and the settings used (``split``, ``inference``, ``solver``).
+  cached detections), the settings used (``split``, ``inference``, ``solver``), ``runtime`` /
+  ``inference_precision`` (who ran the networks) and ``export_size_mb`` (its exported files; 0 for torch).
 - ``evaluation.json`` (the settings used) and ``ensemble_dir.txt``: the folder is a run folder that
   ``localize.py run_dir=`` evaluates again with the same settings.
 - ``poses.txt``: one line per image, columns documented in its header and in the README.
@@ -90,6 +91,8 @@ def predict(ensemble, ensemble_dir: Path, scene, frame_ids: np.ndarray, detectio
            "intrinsics": array_hash(np.array([[f.width, f.height, *f.K.ravel()] for f in frames])),
            "detection": detection, "downsample": downsample, "scene": str(scene.scene_dir)}
     digests.save()
+    if (ensemble.runtime, ensemble.precision) != ("torch", "float32"):  # (the key caches were written with before)
+        key["runtime"] = [ensemble.runtime, ensemble.precision]
     cache = ensemble_dir / "predictions" / f"{config_hash(key)}.npz"
     out = _read_predictions(cache, len(frame_ids), len(ensemble.landmark_ids)) if use_cache else None
     if out is not None:
@@ -174,13 +177,16 @@ def _run_networks(ensemble, scene, frame_ids: np.ndarray, detection: dict, infer
 
 
 def evaluate_ensemble(run_dir, settings: EvaluationSettings | dict | None = None, out_dir=None,
-                      device: str = "auto", use_cache: bool = True, logger=None, progress: bool = True) -> dict:
+                      device: str = "auto", use_cache: bool = True, logger=None, progress: bool = True,
+                      runtime: str = "torch", precision: str = "float32") -> dict:
     """Localize every image of a split with the ensemble of ``run_dir``; write metrics.json, poses.txt,
     poses_colmap/, evaluation.json and ensemble_dir.txt into ``out_dir`` (default: the ensemble folder).
 
     ``run_dir``: an ensemble folder or a run folder (see find_ensemble_dir). ``settings``: the settings to use
     (EvaluationSettings), or changes to the folder's recorded ones (a dict in the layout of evaluation.json,
     e.g. ``{"solver": {"weight_exponent": 1.0}}``), or None for the recorded ones as they are.
+    ``runtime`` / ``precision``: who runs the networks (sldstar.localization.runtime; exported runtimes run on the
+    CPU), an execution choice like ``device``, not a setting of the run.
     """
     from sldstar.evaluation.metrics import detection_metrics, localization_metrics, pose_errors
     from sldstar.geometry import project
@@ -203,7 +209,8 @@ def evaluate_ensemble(run_dir, settings: EvaluationSettings | dict | None = None
     if settings.max_images:
         frame_ids = frame_ids[:settings.max_images]
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    ensemble = Ensemble.from_dir(ensemble_dir, resolve_device(device))
+    ensemble = Ensemble.from_dir(ensemble_dir, "cpu" if runtime != "torch" else resolve_device(device), runtime,
+                                 precision)
     if ensemble.device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
     pred = predict(ensemble, ensemble_dir, scene, frame_ids, detection, inference, downsample, use_cache, progress)
@@ -242,7 +249,8 @@ def evaluate_ensemble(run_dir, settings: EvaluationSettings | dict | None = None
     ckpt_mb = sum(p.stat().st_size for p in ensemble_dir.glob("member_*/best.ckpt")) / 2**20
     metrics.update({
         "split": split, "num_members": len(ensemble.members), "num_landmarks": int(len(ids)),
-        "inference": inference, "device": str(ensemble.device),
+        "inference": inference, "device": str(ensemble.device), "runtime": runtime, "inference_precision": precision,
+        "export_size_mb": sum(f.stat().st_size for f in ensemble.export_files) / 2**20,
         "time_decode_s": float(np.median(pred["time_decode"])),
         "time_network_s": float(np.median(pred["time_network"])),
         "time_detection_s": float(np.median(pred["time_detection"])),
@@ -352,7 +360,8 @@ def run(cfg: DictConfig) -> float:
     run_dir = Path(hydra_run_dir())
     logger = make_logger(cfg, run_dir, group=ensemble_dir.name, name=f"{ensemble_dir.name}-localize",
                          job_type="localize")
-    metrics = evaluate_ensemble(cfg.run_dir, settings, out_dir=run_dir, device=cfg.device, logger=logger or None)
+    metrics = evaluate_ensemble(cfg.run_dir, settings, out_dir=run_dir, device=cfg.device, logger=logger or None,
+                                runtime=cfg.runtime, precision=cfg.inference_precision)
     if logger:
         logger.finalize("success")
     return metrics["recall_5cm_5deg"]

@@ -189,7 +189,8 @@ def run(cfg: DictConfig):
         return None
     # The ensemble-level run: grouped with its members, holds the test metrics.
     logger = make_logger(cfg, run_dir, group=out_dir.name, name=f"{out_dir.name}-ensemble", job_type="ensemble")
-    metrics = evaluate_ensemble(out_dir, settings, out_dir=run_dir, logger=logger or None)
+    metrics = evaluate_ensemble(out_dir, settings, out_dir=run_dir, logger=logger or None,
+                                runtime=cfg.ensemble.runtime, precision=cfg.ensemble.inference_precision)
     if logger:
         logger.finalize("success")
         finish_logger(logger)
