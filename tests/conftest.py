@@ -98,3 +98,20 @@ def official_efficientnet_sld(num_landmarks: int):
                 module.running_mean.uniform_(-0.2, 0.2)
                 module.running_var.uniform_(0.5, 1.5)
     return official.eval()
+
+
+def train_tiny_ensemble(tiny_overrides: list[str], models_dir: Path, run_dir: Path, *extra: str):
+    """Train a tiny ensemble on the tiny scene (trainer=debug: one step per member) into a models folder of its own;
+    returns (config, the run's return value, the ensemble folder). ``run_dir`` is the run's working directory."""
+    from sldstar.pipelines.train import run
+
+    old = os.getcwd()
+    os.chdir(run_dir)  # without Hydra the run directory is the working directory
+    try:
+        cfg = compose_config("train", [*tiny_overrides, f"paths.models_dir={models_dir}", "trainer=debug",
+                                       "data.patch_size=32", "data.batch_size=2", "data.num_workers=0",
+                                       "data.val_max_images=1", "scene.image_downsample=1", *extra])
+        result = run(cfg)
+    finally:
+        os.chdir(old)
+    return cfg, result, Path((run_dir / "ensemble_dir.txt").read_text().strip())

@@ -6,13 +6,12 @@ least 0.95 (the tiny networks' maps vary little, so only the correlation tells a
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from conftest import compose_config
+from conftest import compose_config, train_tiny_ensemble
 
 pytest.importorskip("onnxruntime", reason="the exported runtimes need the deploy extra: pip install -e '.[deploy]'")
 pytest.importorskip("openvino", reason="the exported runtimes need the deploy extra: pip install -e '.[deploy]'")
@@ -26,19 +25,8 @@ from sldstar.pipelines.localize import evaluate_ensemble  # noqa: E402
 @pytest.fixture(scope="module")
 def tiny_ensemble(tiny_prepared, tiny_overrides, tmp_path_factory):
     """A tiny trained 20 x 2 ensemble in a models folder of its own (its exports must not leak into other tests)."""
-    from sldstar.pipelines.train import run
-
-    models = tmp_path_factory.mktemp("runtime-models")
-    run_dir = tmp_path_factory.mktemp("runtime-run")
-    old = os.getcwd()
-    os.chdir(run_dir)
-    try:
-        run(compose_config("train", [*tiny_overrides, f"paths.models_dir={models}", "ensemble=20x2", "trainer=debug",
-                                     "data.patch_size=32", "data.batch_size=2", "data.num_workers=0",
-                                     "data.val_max_images=1", "scene.image_downsample=1", "evaluate=false"]))
-    finally:
-        os.chdir(old)
-    return Path((run_dir / "ensemble_dir.txt").read_text().strip())
+    return train_tiny_ensemble(tiny_overrides, tmp_path_factory.mktemp("runtime-models"),
+                               tmp_path_factory.mktemp("runtime-run"), "ensemble=20x2", "evaluate=false")[2]
 
 
 def _solver(threshold=0.0):

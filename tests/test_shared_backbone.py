@@ -1,0 +1,117 @@
+"""The shared-backbone ensemble (model=sldstar_shared): one backbone, one SLD* head per part, trained together."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from conftest import compose_config, train_tiny_ensemble
+
+from sldstar.models import ModelConfigError, SLDStarShared, build_detector, count_parameters
+
+TINY = {"backbone": "tf_efficientnet_lite0", "stride_mode": "surgery_late", "output_activation": "sigmoid"}
+
+
+def test_each_head_detects_its_own_block_of_channels():
+    torch.manual_seed(0)
+    net = build_detector("sldstar_shared", num_landmarks=12, num_heads=3, **TINY).eval()
+    assert isinstance(net, SLDStarShared) and net.head_sizes == [4, 4, 4]
+    x = torch.rand(2, 3, 64, 96)
+    with torch.no_grad():
+        before = net(x)
+        assert before.shape == (2, 12, 8, 12)
+        net.outputs[1].conv.bias += 1.0  # head 1 changed: only channels 4..7 move
+        after = net(x)
+    torch.testing.assert_close(after[:, :4], before[:, :4])
+    torch.testing.assert_close(after[:, 8:], before[:, 8:])
+    assert float((after[:, 4:8] - before[:, 4:8]).abs().min()) > 0
+
+
+def test_one_backbone_for_all_heads_and_the_config_rebuilds_it():
+    shared = build_detector("sldstar_shared", num_landmarks=60, num_heads=3, **TINY)
+    single = build_detector("sldstar", num_landmarks=20, **TINY)
+    # one backbone + 3 heads, against 3 networks of one backbone + 1 head each
+    head = count_parameters(single) - count_parameters(single.backbone)
+    assert count_parameters(shared) == count_parameters(single.backbone) + 3 * head
+    rebuilt = build_detector(**shared.config)
+    assert rebuilt.config == shared.config and rebuilt.head_sizes == shared.head_sizes
+    assert shared.config["num_heads"] == 3 and shared.config["architecture"] == "sldstar_shared"
+
+
+def test_heads_must_split_the_landmarks_evenly():
+    with pytest.raises(ModelConfigError, match="num_landmarks=10 is not a multiple of num_heads=3"):
+        build_detector("sldstar_shared", num_landmarks=10, num_heads=3, **TINY)
+
+
+def test_the_model_group_gives_one_head_per_part():
+    cfg = compose_config("train", ["model=sldstar_shared", "ensemble=20x4"])
+    assert cfg.model.architecture == "sldstar_shared" and cfg.model.num_heads == 4
+    assert compose_config("train", ["architecture=sldstar_shared", "ensemble=20x3"]).model.num_heads == 3
+
+
+@pytest.fixture(scope="module")
+def shared_trained(tiny_prepared, tiny_overrides, tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("shared-run")
+    cfg, recall, ens = train_tiny_ensemble(tiny_overrides, tmp_path_factory.mktemp("shared-models"), run_dir,
+                                           "model=sldstar_shared", "ensemble=20x2", "solver.detection_threshold=0.0")
+    return cfg, recall, run_dir, ens
+
+
+def test_a_shared_ensemble_is_one_network_over_all_parts(shared_trained):
+    from sldstar.landmarks.partition import partition_landmarks
+    from sldstar.localization.ensemble import Ensemble
+
+    cfg, recall, run_dir, ens = shared_trained
+    assert ens.name.startswith("sldstar_shared-20x2-default-mesh")
+    manifest = json.loads((ens / "ensemble.json").read_text())
+    assert len(manifest["members"]) == 1
+    ids = np.asarray(manifest["members"][0]["landmark_ids"])
+    landmarks = np.zeros((40, 3))  # the default partition depends only on the order: blocks 0..19, 20..39
+    np.testing.assert_array_equal(ids, np.concatenate(partition_landmarks(landmarks, 2, "default")))
+    ensemble = Ensemble.from_dir(ens)
+    (net,) = [m.net for m in ensemble.members]
+    assert isinstance(net, SLDStarShared) and net.head_sizes == [20, 20]
+    np.testing.assert_array_equal(ensemble.landmark_ids, ids)
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["num_landmarks"] == 40 and metrics["recall_5cm_5deg"] == recall
+
+
+def test_one_training_step_trains_every_head(tiny_prepared, tiny_overrides, tmp_path):
+    """Trained together: a batch's loss reaches every head (each part's maps are in every patch's targets)."""
+    from sldstar.data.datamodule import LandmarkDataModule
+    from sldstar.models.lightning_module import LandmarkDetectorModule
+    from sldstar.pipelines.train import member_parts, model_kwargs
+
+    cfg = compose_config("train", [*tiny_overrides, "model=sldstar_shared", "ensemble=20x2", "loss=focal",
+                                   "data.patch_size=32", "data.batch_size=2", "data.num_workers=0",
+                                   "scene.image_downsample=1", f"paths.cache_dir={tmp_path}"])
+    (ids,) = member_parts(cfg, [np.arange(20), np.arange(20, 40)])
+    landmarks = tiny_prepared.landmarks
+    dm = LandmarkDataModule(str(tiny_prepared.scene.root), tiny_prepared.scene.name, ids, landmarks,
+                            tiny_prepared.visibility(cfg.visibility.source), image_downsample=1, patch_size=32,
+                            batch_size=2, num_workers=0, cache_dir=tmp_path)
+    dm.setup("fit")
+    module = LandmarkDetectorModule(model=model_kwargs(cfg), landmark_ids=ids, landmarks_xyz=landmarks[ids],
+                                    image_size=dm.image_size, optim={"loss": "focal"})
+    batch = dm.on_after_batch_transfer(next(iter(dm.train_dataloader())), 0)
+    loss = module.training_step(batch, 0)
+    loss.backward()
+    for k, (head, output) in enumerate(zip(module.net.heads, module.net.outputs, strict=True)):
+        grads = [p.grad for p in (*head.parameters(), *output.parameters())]
+        assert all(g is not None and float(g.abs().sum()) > 0 for g in grads), f"head {k} got no gradient"
+
+
+def test_a_shared_network_exports_like_a_member(shared_trained):
+    pytest.importorskip("onnxruntime", reason="the exported runtimes need the deploy extra")
+    pytest.importorskip("onnxscript", reason="torch.onnx.export needs onnxscript (deploy extra)")
+    from sldstar.localization.ensemble import Ensemble
+
+    ens = shared_trained[3]
+    torch_ens, exported = Ensemble.from_dir(ens), Ensemble.from_dir(ens, runtime="onnxruntime")
+    w, h = torch_ens.image_size
+    x = torch.rand(1, 3, h, w, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        ref = torch_ens.heatmaps(x)[0]
+    assert float((ref - exported.heatmaps(x)[0]).abs().max()) < 1e-4
