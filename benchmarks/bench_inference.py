@@ -1,30 +1,181 @@
-"""Ensemble inference per image: sequential vs batched members, detection extraction, pose solving, end to end.
+"""Ensemble inference per image: the runtimes side by side on a trained ensemble, or the members' execution modes.
 
-    python benchmarks/bench_inference.py                       # 125 x 8 SLD* ensemble at 640 x 352
-    python benchmarks/bench_inference.py --members 2 --landmarks 150 --repeats 3
+    python benchmarks/bench_inference.py --threads 2                       # runtimes on the newest trained ensemble
+    python benchmarks/bench_inference.py --ensemble data/models/synthetic/<ensemble> --threads 2 --rounds 5
+    python benchmarks/bench_inference.py --random --repeats 2              # 125 x 8 random weights: modes, solver
 
-Networks are randomly initialised (speed does not depend on the weights). Detection and solving run on
-heatmaps that carry one Gaussian peak per visible landmark at its true projection plus noise, so the solver
-sees a realistic number of matches (50 % of landmarks visible, 20 % of those outliers).
-Prints a markdown table (median of --repeats runs) with the machine and this command.
+Trained ensemble (default: the newest complete one under data/models/; or --ensemble, a folder or a training run):
+every runtime of --runtimes (``runtime:precision``, sldstar.localization.runtime) localizes the whole test split
+through the evaluation pipeline (sldstar.pipelines.localize; exports are made once per member and cached, and that
+time is not counted), with the solver settings ``python src/train.py`` evaluates with (conf/experiment/quickstart.yaml;
+--override changes them). Network time per image: the median over --rounds rounds in which every runtime runs the
+networks on the same --timing-images test images in turn, so a busy machine slows all of them alike; the ratio is
+against eager PyTorch float32 in the same run. Agreement with eager float32: detections (the same landmarks detected,
+median / max sub-pixel offset of the common ones) and poses (the same images localized, largest rotation and
+translation difference between the two estimates). Prints a markdown table with the machine and this command.
+
+--random: randomly initialised networks (speed does not depend on the weights), sequential vs batched members, and
+detection and solving on heatmaps that carry one Gaussian peak per visible landmark at its true projection plus
+noise, so the solver sees a realistic number of matches (50 % of landmarks visible, 20 % of those outliers).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
 import platform
 import statistics
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
+from hydra import compose, initialize_config_dir
 
-from sldstar.geometry import intrinsics_matrix, look_at, project
+from sldstar.data.image_cache import load_resized_image, training_intrinsics
+from sldstar.geometry import intrinsics_matrix, look_at, pose_error, project, quat_wxyz_to_matrix
 from sldstar.localization.detections import detection_weights, extract_detections
 from sldstar.localization.ensemble import Ensemble
+from sldstar.localization.runtime import check_runtime
 from sldstar.localization.solver import SolverConfig, solve_pose
 from sldstar.models.lightning_module import LandmarkDetectorModule
+from sldstar.pipelines.localize import evaluate_ensemble, predict, solver_config
+from sldstar.scene.indoor6 import Indoor6Scene
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_RUNTIMES = ("torch:float32,torch:bfloat16,onnxruntime:float32,onnxruntime:int8,openvino:float32,"
+                    "openvino:bfloat16,openvino:int8")
+
+
+def newest_ensemble(models_dir: Path) -> Path:
+    """The most recently written ensemble folder whose members all finished training."""
+    done = [d for d in models_dir.glob("*/*/ensemble.json")
+            if all((d.parent / m["checkpoint"]).is_file() for m in json.loads(d.read_text())["members"])]
+    if not done:
+        raise SystemExit(f"no trained ensemble under {models_dir}: train one (python src/train.py) or pass --ensemble")
+    return max(done, key=lambda p: p.stat().st_mtime).parent
+
+
+def read_poses(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(success (n,), R (n, 3, 3), t (n, 3)) of a poses.txt."""
+    rows = np.loadtxt(path, usecols=range(1, 13), ndmin=2)
+    R = np.stack([quat_wxyz_to_matrix(q) if ok else np.full((3, 3), np.nan) for ok, q in zip(rows[:, 0], rows[:, 5:9],
+                                                                                            strict=True)])
+    return rows[:, 0].astype(bool), R, rows[:, 9:12]
+
+
+def test_images(ensemble_dir: Path, count: int) -> list[torch.Tensor]:
+    """The first ``count`` test images at the network input size, (1, 3, H, W) float in [0, 1], as localize reads."""
+    manifest = json.loads((ensemble_dir / "ensemble.json").read_text())
+    scene = Indoor6Scene(manifest["scene"]["root"], manifest["scene"]["name"])
+    images = []
+    for j in scene.split_indices("test")[:count]:
+        frame = scene.frames[j]
+        _, size = training_intrinsics(frame, int(manifest["scene"]["image_downsample"]))
+        img = load_resized_image(scene.image_path(frame.name), (frame.width, frame.height), size)
+        images.append(torch.from_numpy(img).permute(2, 0, 1)[None].float().div(255.0))
+    return images
+
+
+def trained_ensemble_table(a, argv) -> None:
+    ensemble_dir = Path(a.ensemble) if a.ensemble else newest_ensemble(REPO / "data" / "models")
+    if not (ensemble_dir / "ensemble.json").is_file():
+        ensemble_dir = Path((ensemble_dir / "ensemble_dir.txt").read_text().strip())
+    runtimes = [tuple(r.split(":")) for r in a.runtimes.split(",")]
+    for runtime, precision in runtimes:
+        check_runtime(runtime, precision)
+    if runtimes[0] != ("torch", "float32"):
+        runtimes.insert(0, ("torch", "float32"))  # the baseline of every ratio
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+        solver_cfg = compose(config_name="train", overrides=list(a.override)).solver
+    _, detection = solver_config(solver_cfg)
+    manifest = json.loads((ensemble_dir / "ensemble.json").read_text())
+    scene = Indoor6Scene(manifest["scene"]["root"], manifest["scene"]["name"])
+    frames = scene.split_indices("test")
+    downsample = int(manifest["scene"]["image_downsample"])
+    work = Path(tempfile.mkdtemp(prefix="bench_inference-"))
+    results = {}
+    for runtime, precision in runtimes:  # accuracy on the whole test split (and the exports, made once, untimed)
+        print(f"{runtime} {precision}: localizing {len(frames)} test images", file=sys.stderr, flush=True)
+        out = work / f"{runtime}-{precision}"
+        with contextlib.redirect_stdout(sys.stderr):  # the exporter's and the evaluation's own messages
+            ensemble = Ensemble.from_dir(ensemble_dir, "cpu", runtime, precision)
+            pred = predict(ensemble, ensemble_dir, scene, frames, detection, "sequential", downsample,
+                           use_cache=False, progress=False)
+            metrics = evaluate_ensemble(ensemble_dir, solver_cfg=solver_cfg, out_dir=out, device="cpu",
+                                        progress=False, runtime=runtime, precision=precision)
+        results[runtime, precision] = {"ensemble": ensemble, "pred": pred, "metrics": metrics,
+                                       "poses": read_poses(out / "poses.txt"), "times": []}
+    images = test_images(ensemble_dir, a.timing_images)
+    for _ in range(a.rounds):  # interleaved: every runtime in every round
+        for r in results.values():
+            ens = r["ensemble"]
+            ens.heatmaps(images[0])  # warm-up of this round
+            for x in images:
+                t0 = time.perf_counter()
+                ens.heatmaps(x)
+                r["times"].append(time.perf_counter() - t0)
+
+    base = results["torch", "float32"]
+    t_base = statistics.median(base["times"])
+    ok0, R0, t0 = base["poses"]
+    n = len(ok0)
+    cmd = "python benchmarks/bench_inference.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    print(f"# Ensemble inference by runtime: {ensemble_dir.name} ({len(base['ensemble'].members)} networks, "
+          f"{len(base['ensemble'].landmark_ids)} landmarks, {base['ensemble'].image_size[0]}x"
+          f"{base['ensemble'].image_size[1]}), {n} test images, CPU")
+    print(f"machine: {platform.platform()}, {platform.processor() or platform.machine()}, torch {torch.__version__}, "
+          f"{torch.get_num_threads()} threads; {a.rounds} rounds x {len(images)} images; command: `{cmd.strip()}`\n")
+    print("| runtime | precision | network time per image (s) | vs eager float32 | recall 5 cm / 5 deg | "
+          "recall 10 cm / 10 deg | detections equal | uv offset median / max (px) | same poses | "
+          "largest pose difference | files (MB) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for (runtime, precision), r in results.items():
+        t_net = statistics.median(r["times"])
+        m = r["metrics"]
+        det0, det = base["pred"]["detected"], r["pred"]["detected"]
+        common = det0 & det
+        offset = np.linalg.norm(base["pred"]["uv"] - r["pred"]["uv"], axis=-1)[common]
+        ok, R, t = r["poses"]
+        both = ok & ok0
+        diffs = [pose_error(R[i], t[i], R0[i], t0[i]) for i in np.flatnonzero(both)]
+        d_rot = max((d[0] for d in diffs), default=0.0)
+        d_trans = max((d[1] for d in diffs), default=0.0)
+        print(f"| {runtime} | {precision} | {t_net:.3f} | {t_base / t_net:.2f}x | "
+              f"{m['recall_5cm_5deg']:.1%} ({round(m['recall_5cm_5deg'] * n)}/{n}) | {m['recall_10cm_10deg']:.1%} | "
+              f"{(det0 == det).mean():.2%} | {np.median(offset) if len(offset) else 0:.2f} / "
+              f"{offset.max() if len(offset) else 0:.1f} | {int((ok == ok0).sum())}/{n} | "
+              f"{d_rot:.2g} deg, {100 * d_trans:.2g} cm | {m['export_size_mb']:.1f} |")
+    print(f"\nsolver: window {detection['window']}, detection threshold {detection['detection_threshold']}, "
+          f"RANSAC threshold {solver_cfg.ransac_threshold_px} px; 'same poses': images localized by both or by "
+          "neither; the pose difference is over the images both localized")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--ensemble", help="trained ensemble folder or training run (default: the newest in data/models)")
+    p.add_argument("--runtimes", default=DEFAULT_RUNTIMES, help="comma list of runtime:precision")
+    p.add_argument("--rounds", type=int, default=3, help="timing rounds (every runtime once per round)")
+    p.add_argument("--timing-images", type=int, default=8, help="test images timed per round")
+    p.add_argument("--override", action="append", default=[], help="Hydra override of the solver settings")
+    p.add_argument("--threads", type=int, default=None, help="torch (and runtime) threads; default: torch's")
+    p.add_argument("--random", action="store_true", help="random-weights table: execution modes, detection, solver")
+    p.add_argument("--members", type=int, default=8, help="--random: networks")
+    p.add_argument("--landmarks", type=int, default=125, help="--random: landmarks per member")
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=352)
+    p.add_argument("--repeats", type=int, default=3, help="--random: timed repeats")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="--random: device")
+    a = p.parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    if a.random:
+        random_ensemble_table(a, argv)
+    else:
+        trained_ensemble_table(a, argv)
 
 
 def timed(fn, repeats):
@@ -55,15 +206,8 @@ def synthetic_heatmaps(members, landmarks, R, t, K, size, ds, rng):
     return [heat[:, k * per : (k + 1) * per] for k in range(members)]
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--members", type=int, default=8)
-    p.add_argument("--landmarks", type=int, default=125, help="landmarks per member")
-    p.add_argument("--width", type=int, default=640)
-    p.add_argument("--height", type=int, default=352)
-    p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    a = p.parse_args(argv)
+def random_ensemble_table(a, argv):
+    """The --random table: sequential vs batched members of a randomly initialised ensemble, detection, solver."""
     rng = np.random.default_rng(0)
     torch.manual_seed(0)
     N = a.members * a.landmarks
