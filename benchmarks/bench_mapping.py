@@ -100,7 +100,9 @@ def main(argv=None):
             rows.append({"recipe": name, "networks": m["num_members"], "landmarks": m["num_landmarks"],
                          "train_s": train_s, "export_s": export_s, "recall": m["recall_5cm_5deg"],
                          "recall10": m["recall_10cm_10deg"], "images": m["num_images"],
-                         "network_s": m["time_network_s"], "size_mb": m["model_size_mb"]})
+                         "network_s": m["time_network_s"],
+                         # what the map needs on disk: the exported files, or the float32 weights
+                         "size_mb": m["export_size_mb"] or m["model_size_mb"]})
 
     cmd = "python benchmarks/bench_mapping.py " + shlex.join(argv if argv is not None else sys.argv[1:])
     import torch  # only for the machine line (the steps above run in their own processes)
