@@ -7,8 +7,8 @@
 Trained ensemble (default: the newest complete one under data/models/; or --ensemble, a folder or a training run):
 every runtime of --runtimes (``runtime:precision``, sldstar.localization.runtime) localizes the whole test split
 through the evaluation pipeline (sldstar.pipelines.localize; exports are made once per member and cached, and that
-time is not counted), with the solver settings ``python src/train.py`` evaluates with (conf/experiment/quickstart.yaml;
---override changes them). Network time per image: the median over --rounds rounds in which every runtime runs the
+time is not counted), with the settings the ensemble records (sldstar.localization.settings; --override
+solver.window=5 changes one). Network time per image: the median over --rounds rounds in which every runtime runs the
 networks on the same --timing-images test images in turn, so a busy machine slows all of them alike; the ratio is
 against eager PyTorch float32 in the same run. Agreement with eager float32: detections (the same landmarks detected,
 median / max sub-pixel offset of the common ones) and poses (the same images localized, largest rotation and
@@ -33,16 +33,17 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from hydra import compose, initialize_config_dir
+import yaml
 
 from sldstar.data.image_cache import load_resized_image, training_intrinsics
 from sldstar.geometry import intrinsics_matrix, look_at, pose_error, project, quat_wxyz_to_matrix
 from sldstar.localization.detections import detection_weights, extract_detections
 from sldstar.localization.ensemble import Ensemble
 from sldstar.localization.runtime import check_runtime
+from sldstar.localization.settings import resolve_settings
 from sldstar.localization.solver import SolverConfig, solve_pose
 from sldstar.models.lightning_module import LandmarkDetectorModule
-from sldstar.pipelines.localize import evaluate_ensemble, predict, solver_config
+from sldstar.pipelines.localize import DETECTION_KEYS, evaluate_ensemble, predict
 from sldstar.scene.indoor6 import Indoor6Scene
 
 REPO = Path(__file__).resolve().parents[1]
@@ -89,9 +90,16 @@ def trained_ensemble_table(a, argv) -> None:
         check_runtime(runtime, precision)
     if runtimes[0] != ("torch", "float32"):
         runtimes.insert(0, ("torch", "float32"))  # the baseline of every ratio
-    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
-        solver_cfg = compose(config_name="train", overrides=list(a.override)).solver
-    _, detection = solver_config(solver_cfg)
+    changes: dict = {}
+    for override in a.override:  # solver.window=5 -> {"solver": {"window": 5}} (the layout of evaluation.json)
+        key, _, value = override.partition("=")
+        *parents, leaf = key.split(".")
+        target = changes
+        for parent in parents:
+            target = target.setdefault(parent, {})
+        target[leaf] = yaml.safe_load(value)
+    settings = resolve_settings(ensemble_dir, changes)
+    detection = {k: settings.solver_group()[k] for k in DETECTION_KEYS}
     manifest = json.loads((ensemble_dir / "ensemble.json").read_text())
     scene = Indoor6Scene(manifest["scene"]["root"], manifest["scene"]["name"])
     frames = scene.split_indices("test")
@@ -105,8 +113,8 @@ def trained_ensemble_table(a, argv) -> None:
             ensemble = Ensemble.from_dir(ensemble_dir, "cpu", runtime, precision)
             pred = predict(ensemble, ensemble_dir, scene, frames, detection, "sequential", downsample,
                            use_cache=False, progress=False)
-            metrics = evaluate_ensemble(ensemble_dir, solver_cfg=solver_cfg, out_dir=out, device="cpu",
-                                        progress=False, runtime=runtime, precision=precision)
+            metrics = evaluate_ensemble(ensemble_dir, settings, out_dir=out, device="cpu", progress=False,
+                                        runtime=runtime, precision=precision)
         results[runtime, precision] = {"ensemble": ensemble, "pred": pred, "metrics": metrics,
                                        "poses": read_poses(out / "poses.txt"), "times": []}
     images = test_images(ensemble_dir, a.timing_images)
@@ -149,9 +157,9 @@ def trained_ensemble_table(a, argv) -> None:
               f"{(det0 == det).mean():.2%} | {np.median(offset) if len(offset) else 0:.2f} / "
               f"{offset.max() if len(offset) else 0:.1f} | {int((ok == ok0).sum())}/{n} | "
               f"{d_rot:.2g} deg, {100 * d_trans:.2g} cm | {m['export_size_mb']:.1f} |")
-    print(f"\nsolver: window {detection['window']}, detection threshold {detection['detection_threshold']}, "
-          f"RANSAC threshold {solver_cfg.ransac_threshold_px} px; 'same poses': images localized by both or by "
-          "neither; the pose difference is over the images both localized")
+    print(f"\nsettings of the ensemble (with --override): window {detection['window']}, detection threshold "
+          f"{detection['detection_threshold']}, RANSAC threshold {settings.solver.ransac_threshold_px} px; 'same "
+          "poses': images localized by both or by neither; the pose difference is over the images both localized")
 
 
 def main(argv=None):
@@ -160,7 +168,7 @@ def main(argv=None):
     p.add_argument("--runtimes", default=DEFAULT_RUNTIMES, help="comma list of runtime:precision")
     p.add_argument("--rounds", type=int, default=3, help="timing rounds (every runtime once per round)")
     p.add_argument("--timing-images", type=int, default=8, help="test images timed per round")
-    p.add_argument("--override", action="append", default=[], help="Hydra override of the solver settings")
+    p.add_argument("--override", action="append", default=[], help="a setting, e.g. solver.window=5")
     p.add_argument("--threads", type=int, default=None, help="torch (and runtime) threads; default: torch's")
     p.add_argument("--random", action="store_true", help="random-weights table: execution modes, detection, solver")
     p.add_argument("--members", type=int, default=8, help="--random: networks")

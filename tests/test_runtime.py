@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import compose_config, train_tiny_ensemble
+from conftest import train_tiny_ensemble
 
 pytest.importorskip("onnxruntime", reason="the exported runtimes need the deploy extra: pip install -e '.[deploy]'")
 pytest.importorskip("openvino", reason="the exported runtimes need the deploy extra: pip install -e '.[deploy]'")
@@ -27,12 +27,6 @@ def tiny_ensemble(tiny_prepared, tiny_overrides, tmp_path_factory):
     """A tiny trained 20 x 2 ensemble in a models folder of its own (its exports must not leak into other tests)."""
     return train_tiny_ensemble(tiny_overrides, tmp_path_factory.mktemp("runtime-models"),
                                tmp_path_factory.mktemp("runtime-run"), "ensemble=20x2", "evaluate=false")[2]
-
-
-def _solver(threshold=0.0):
-    # a low detection threshold so the barely trained tiny networks give the solver something to work with
-    cfg = compose_config("train", [])
-    return {**dict(cfg.solver), "detection_threshold": threshold}
 
 
 def _test_image(ensemble: Ensemble, seed=0) -> torch.Tensor:
@@ -57,8 +51,9 @@ def test_exported_float32_gives_the_pytorch_detections_and_poses(tiny_ensemble, 
         assert float((a - b).abs().max()) < 1e-4
     poses = {}
     for name in ("torch", runtime):
-        m = evaluate_ensemble(tiny_ensemble, solver_cfg=_solver(), out_dir=tmp_path / name, use_cache=False,
-                              progress=False, runtime=name)
+        # a detection threshold of 0 so that the barely trained tiny networks give the solver something to work with
+        m = evaluate_ensemble(tiny_ensemble, {"solver": {"detection_threshold": 0.0}}, out_dir=tmp_path / name,
+                              use_cache=False, progress=False, runtime=name)
         assert m["runtime"] == name and m["predictions_cached"] is False
         poses[name] = _poses(tmp_path / name / "poses.txt")
     ref_poses, got = poses["torch"], poses[runtime]
