@@ -300,16 +300,23 @@ def _model(c: _Checker, model) -> None:
         "output_stride": choice((1, 2, 4, 8, 16, 32)), "branch_channels": integer(1),
         "feature_channels": integer(1), "dilations": list_of(integer(1), min_length=1),
         "normalize_input": choice(NORMALIZE_MODES), "output_activation": choice(OUTPUT_ACTIVATIONS),
-        "upsample": boolean(), "upsample_channels": optional(integer(1))}, accepted=accepted)
+        "upsample": boolean(), "upsample_channels": optional(integer(1)), "num_heads": integer(1)},
+        accepted=accepted)
 
 
 def _ensemble(c: _Checker, ens, scene, vis) -> None:
     from sldstar.localization.ensemble import INFERENCE_MODES
+    from sldstar.localization.runtime import PRECISIONS, RUNTIMES, SUPPORTED
 
     ens = c.table("ensemble", ens, {
         "name": text(), "landmarks_per_member": integer(1), "num_members": integer(1),
-        "member": optional(integer(0)), "inference": choice(INFERENCE_MODES)},
+        "member": optional(integer(0)), "inference": choice(INFERENCE_MODES), "runtime": choice(RUNTIMES),
+        "inference_precision": choice(PRECISIONS)},
         required=("name", "landmarks_per_member", "num_members"))
+    runtime, precision = ens.get("runtime", "torch"), ens.get("inference_precision", "float32")
+    if runtime in SUPPORTED and precision in PRECISIONS and precision not in SUPPORTED[runtime]:
+        c.add("ensemble.inference_precision", precision, f"one that ensemble.runtime={runtime} offers: "
+              f"{', '.join(SUPPORTED[runtime])}")
     a, b, member = ens.get("landmarks_per_member"), ens.get("num_members"), ens.get("member")
     if _is_int(b) and _is_int(member) and not member < b:
         c.add("ensemble.member", member, f"a member index in [0, {b}) (ensemble.num_members={b})")
@@ -435,9 +442,11 @@ def _top_level(task: str) -> dict[str, Check]:
         return seed
     if task == "localize":
         from sldstar.localization.ensemble import INFERENCE_MODES
+        from sldstar.localization.runtime import PRECISIONS, RUNTIMES
 
         return {**seed, "run_dir": text(), "split": choice((*SPLITS, "all")), "inference": choice(INFERENCE_MODES),
-                "device": text(), "batch_size": integer(1), "max_images": optional(integer(1))}
+                "device": text(), "batch_size": integer(1), "max_images": optional(integer(1)),
+                "runtime": choice(RUNTIMES), "inference_precision": choice(PRECISIONS)}
     return {**seed, "resume": boolean(), "evaluate": boolean(), "eval_split": choice((*SPLITS, "all"))}
 
 
