@@ -8,8 +8,8 @@
 #   DEVICE=cpu SMALL=1 bash benchmarks/gpu.sh # smoke test of the script itself on a CPU (tiny sizes)
 #
 # Without data/synthetic the training benchmarks generate a small random-texture scene of their own; the time-to-map
-# benchmark generates and prepares the synthetic scene first (not timed). The exported runtimes (ONNX Runtime,
-# OpenVINO) run on the machine's CPU cores; PyTorch runs on $DEVICE.
+# benchmark generates and prepares the synthetic scene first (not timed). The runtimes table runs every row on the
+# machine's CPU cores (eager PyTorch included, so its ratios compare like with like); the maps train on $DEVICE.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-benchmarks/out}
