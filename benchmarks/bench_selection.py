@@ -24,7 +24,7 @@ ROOM = np.array([20.0, 10.0, 3.0])
 
 
 def official_style_greedy(xyz, scores, candidates, num_landmarks, cfg: SelectionConfig):
-    """The official loop (spec 2.1): per pass, each candidate against all selected, in Python."""
+    """The official loop (``utils/landmark_selection.py``): per pass, each candidate against all selected, in Python."""
     ids = np.flatnonzero(candidates)
     order = ids[np.argsort(-scores[ids], kind="stable")]
     selected: list[int] = []

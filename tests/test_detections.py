@@ -14,7 +14,7 @@ from sldstar.localization.detections import (
 )
 
 H, W = 44, 80  # 640x352 input at stride 8
-SIGMA = 2.5  # the SLD* target sigma in heatmap cells (spec 4.3)
+SIGMA = 2.5  # the SLD* target sigma in heatmap cells (official ``utils/heatmap.py``)
 
 
 def gaussian(x0: float, y0: float, peak: float = 1.0, h: int = H, w: int = W, sigma: float = SIGMA):
@@ -50,7 +50,7 @@ def test_window_recovers_subpixel_blob_positions():
         assert torch.all((cells[:, l, 0] - x).abs() < 0.1)
         assert torch.all((cells[:, l, 1] - y).abs() < 0.1)
     assert det.detected.all()
-    # uv is in input pixels: cell * stride, no half-pixel offset (spec 4.3).
+    # uv is in input pixels: cell * stride, no half-pixel offset (``generate_heat_maps_gpu``).
     unit = extract_detections(heat, output_stride=1)
     torch.testing.assert_close(det.uv, unit.uv * 8.0)
 

@@ -1,4 +1,4 @@
-"""Round trips and validation errors of every Indoor-6 file format (spec section 1)."""
+"""Round trips and validation errors of every Indoor-6 file format (official ``dataloader/indoor6.py``)."""
 
 import pickle
 
@@ -71,7 +71,7 @@ def test_intrinsics_round_trip_and_double_space(tmp_path):
     assert back.width == 1280 and back.height == 720 and back.colmap_name == "7-frame000001.jpg"
     np.testing.assert_allclose([back.f, back.cx, back.cy, back.k], [1050.5, 640.25, 360.75, 0.0123])
     assert back.session == 7
-    # The release has a double space somewhere: split(' ') gives 8 fields (spec 1.3).
+    # The release has a double space somewhere: split(' ') gives 8 fields ([main] ``Indoor6``).
     (tmp_path / "b.intrinsics.txt").write_text("1280 720 1050.5 640 360  0.01 3-x.jpg\n")
     assert io6.read_intrinsics(tmp_path / "b.intrinsics.txt").colmap_name == "3-x.jpg"
 

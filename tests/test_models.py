@@ -1,5 +1,5 @@
-"""Tests of sldstar.models: strides and shapes, parameter counts (spec 5.3), stride surgery against the official
-layer grouping (spec 5.1), pretrained-weight handling without network, config round trips."""
+"""Tests of sldstar.models: strides and shapes, parameter counts (docs/official_code.md §6), stride surgery against
+the official layer grouping (``models/blocks.py``), pretrained-weight handling without network, config round trips."""
 
 from __future__ import annotations
 
@@ -67,10 +67,10 @@ def _ceil_div(n: int, d: int) -> int:
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# parameter counts (spec 5.3)
+# parameter counts (docs/official_code.md §6)
 
 
-def test_sldstar_parameter_counts_match_spec(sldstar125):
+def test_sldstar_parameter_counts_match_the_official_network(sldstar125):
     assert count_parameters(sldstar125.backbone) == 2_958_848
     assert count_parameters(sldstar125.head) == 922_560
     assert count_parameters(sldstar125) == 3_921_533
@@ -119,7 +119,7 @@ def test_heatmap_shapes_and_strides(detector, architecture, kwargs, stride, step
 
 @pytest.mark.slow
 def test_sldstar_indoor6_resolution(sldstar125):
-    """A 640 x 352 Indoor-6 image gives the official 80 x 44 grid (spec 5.2)."""
+    """A 640 x 352 Indoor-6 image gives the official 80 x 44 grid (``inference.py``)."""
     with torch.no_grad():
         heatmaps = sldstar125(torch.rand(1, 3, 352, 640))
     assert tuple(heatmaps.shape) == (1, 125, 44, 80)
@@ -182,7 +182,8 @@ def test_resnet_surgery_sets_main_and_shortcut_strides(detector):
 
 def _official_surgery_receptive_field() -> int:
     """Receptive field (input px) of tf_efficientnet_lite0 after the official ds = 8 surgery, from the block
-    table of spec 5.1: 1 + sum (k - 1) * jump over the 3x3/5x5 convs, jump = product of strides before."""
+    layer table of ``_make_efficientnet_backbone``: 1 + sum (k - 1) * jump over the 3x3/5x5 convs, jump = product
+    of strides before."""
     kernels_strides = (
         [(3, 2), (3, 1)]  # conv_stem, blocks[0] DS
         + [(3, 2), (3, 1)]  # blocks[1]

@@ -423,7 +423,7 @@ def test_mesh_visibility_margin_and_errors(room):
 
 
 def official_reference(sfm_vis, X, K, R, t, width, height, depth, cfg):
-    """Loop-by-loop port of utils/generate_visibility_depth_normal.py (spec 3), generalised to any image
+    """Loop-by-loop port of utils/generate_visibility_depth_normal.py (3dv24 ``extract``), generalised to any image
     size and window; depth[j] is None for an image without a depth file."""
     n, m = sfm_vis.shape
     vis_depth = sfm_vis.copy()

@@ -1,4 +1,4 @@
-# Training patches (spec section 4.2): 4 positive + 4 random 96x96 patches per item, 8 items per batch.
+# Training patches (official Indoor6Patches, dataloader/indoor6.py): 4 positive + 4 random 96x96 patches per item, 8 items per batch.
 patch_size: 96
 positives: 4
 randoms: 4

@@ -1,5 +1,5 @@
 # @package _global_
-# The official loss: summed squared heatmap error on the raw linear output (spec section 6).
+# The official loss: summed squared heatmap error on the raw linear output (official train.py, train_patches).
 optim:
   loss: mse
 model:

@@ -1,4 +1,4 @@
-# The official recipe (spec section 6): summed MSE, AdamW 1e-3 (eps 1e-4, wd 0.01), StepLR 40 epochs x 0.5.
+# The official recipe (official train.py, train_patches): summed MSE, AdamW 1e-3 (eps 1e-4, wd 0.01), StepLR 40 epochs x 0.5.
 loss: mse            # mse (official) or focal (set by the loss=focal group, with model.output_activation=sigmoid)
 lr: 1.0e-3
 betas: [0.9, 0.999]

@@ -7,7 +7,7 @@ name: scene6
 image_downsample: 2          # 1280x720 -> 640x352, as the official code
 num_landmarks: 1000
 landmark_tag: v
-# Official constants (spec 2.1, 3, 9).
+# Official constants (utils/landmark_selection.py; docs/official_code.md §2-3).
 selection:
   min_track_length: 25
   max_depth_mean: 10.0

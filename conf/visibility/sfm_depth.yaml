@@ -1,4 +1,4 @@
-# The official code's depth + normal procedure (spec section 3), for comparison.
+# The official code's depth + normal procedure (utils/generate_visibility_depth_normal.py), for comparison.
 source: sfm_depth
 file_suffix: _sfm_depth
 params:

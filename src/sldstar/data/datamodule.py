@@ -3,7 +3,7 @@
 * train: :class:`sldstar.data.patches.PatchDataset` items (``positives + randoms`` patches each), one epoch =
   one item per train image in a shuffled order; the batched warp/label/target step
   (:meth:`PatchSampler.build_batch`) runs in ``on_after_batch_transfer``, i.e. on the training device.
-* val / test: full images at training resolution with their ground truth (spec 4.1).
+* val / test: full images at training resolution with their ground truth (official ``Indoor6``).
 
 All images come from the decoded-once cache (:mod:`sldstar.data.image_cache`).
 """
@@ -29,7 +29,7 @@ class LandmarkDataError(ValueError):
 
 
 class FullImageDataset(Dataset):
-    """Full images of some frames with their ground truth (spec 4.1).
+    """Full images of some frames with their ground truth (official ``Indoor6.__getitem__``).
 
     Item: ``image`` (3, H, W) float32 in [0, 1], ``K`` (3, 3) float32 at training resolution, ``R`` (3, 3) and
     ``t`` (3,) float64 cam_from_world, ``landmarks_cam`` (L, 3) float32 camera-frame landmarks, ``landmark_uv``

@@ -1,4 +1,4 @@
-"""Ground-truth landmark heatmaps and the loss mask (spec section 4.3).
+"""Ground-truth landmark heatmaps and the loss mask (official ``utils/heatmap.py``).
 
 A heatmap cell (i, j) stands for input pixel (ds * j, ds * i): landmark coordinates are divided by the
 output stride ds with no half-pixel offset, exactly as the official ``generate_heat_maps_gpu``.
@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import torch
 
-#: Visibility value of a landmark inside the patch/image but labelled not visible (spec 4.1, 4.2).
+#: Visibility value of a landmark inside the patch/image but labelled not visible (``Indoor6``, ``Indoor6Patches``).
 INSIDE_NOT_VISIBLE = 0.5
-#: Gaussian values below this are set to 0 (spec 4.3).
+#: Gaussian values below this are set to 0 (``generate_heat_maps_gpu``).
 HEATMAP_FLOOR = 0.1
-#: A map whose maximum exceeds this is divided by it, so visible maps peak at exactly 1 (spec 4.3).
+#: A map whose maximum exceeds this is divided by it, so visible maps peak at exactly 1 (``generate_heat_maps_gpu``).
 NORMALISE_ABOVE = 0.5
-#: The official sigma is 20 input pixels, i.e. 20 / ds heatmap cells (spec 4.3).
+#: The official sigma is 20 input pixels, i.e. 20 / ds heatmap cells (``train.py`` ``train_patches``).
 SIGMA_INPUT_PIXELS = 20.0
 
 
@@ -62,5 +62,5 @@ def gaussian_heatmaps(uv_BL2: torch.Tensor, value_BL: torch.Tensor, height: int,
 
 
 def loss_mask(value_BL: torch.Tensor) -> torch.Tensor:
-    """Which maps enter the loss (B, L) bool: all except those inside but not visible (value 0.5, spec 4.3)."""
+    """Which maps enter the loss (B, L) bool: all except those inside but not visible (value 0.5, ``train_patches``)."""
     return value_BL != INSIDE_NOT_VISIBLE

@@ -1,10 +1,10 @@
 """Decode every image of a scene once, at training resolution, into a memory-mapped uint8 array.
 
-The official code decodes and resizes up to five full JPEGs per training item (spec 10.7). Here each image
-is decoded once with the official resize (spec 1.3: ``W' = (W // (32 s)) * 32``, same for H, non-uniform
-stretch with PIL BILINEAR, K scaled per axis) and stored as ``images.npy`` (M, H', W', 3) uint8, row j =
-global image index j, beside ``K.npy`` (M, 3, 3) with the scaled intrinsics. Patches are then cropped from
-the memory map, so only the pages that are read ever leave the disk cache.
+The official code decodes and resizes up to five full JPEGs per training item (``Indoor6Patches``). Here each
+image is decoded once with the official resize (``Indoor6._modify_intrinsic``: ``W' = (W // (32 s)) * 32``, same
+for H, non-uniform stretch with PIL BILINEAR, K scaled per axis) and stored as ``images.npy`` (M, H', W', 3)
+uint8, row j = global image index j, beside ``K.npy`` (M, 3, 3) with the scaled intrinsics. Patches are then
+cropped from the memory map, so only the pages that are read ever leave the disk cache.
 
 Cache folder: ``<cache_dir>/<scene>-<W'>x<H'>-<key>/`` where ``key`` hashes the resolved scene path, the
 training size, the image list (names, byte sizes, modification times) and the scaled intrinsics; any change
@@ -42,7 +42,7 @@ log = logging.getLogger(__name__)
 
 
 def training_intrinsics(frame: Frame, downsample: int) -> tuple[np.ndarray, tuple[int, int]]:
-    """K (3, 3) of ``frame`` at training resolution and that size (W', H') (spec 1.3).
+    """K (3, 3) of ``frame`` at training resolution and that size (W', H') (``Indoor6._modify_intrinsic``).
 
     sx = W'/W and sy = H'/H differ in general (Indoor-6 at s=2: 0.5 and 352/720), so fx != fy afterwards.
     """

@@ -1,4 +1,5 @@
-"""SLD* training patches (spec 4.2), vectorised over a batch and able to run on the training device.
+"""SLD* training patches (official ``Indoor6Patches`` in ``dataloader/indoor6.py``), vectorised over a batch and
+able to run on the training device.
 
 One item = ``positives`` landmark-centred patches (each from a train image that sees the landmark, through
 a random virtual rotation and focal scale) + ``randoms`` uniform crops of the item's own image; every patch
@@ -114,7 +115,8 @@ def unwarped_origin(uv_N2: np.ndarray, shift_N2: np.ndarray, patch_size: int, wi
 
 
 def outside_count(src_xy_NS2: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Sampling points (N, S, 2) whose normalised grid coordinate is outside [-1, 1] (spec 4.2), per patch (N,)."""
+    """Sampling points (N, S, 2) whose normalised grid coordinate is outside [-1, 1] (``Indoor6Patches``), per
+    patch (N,)."""
     scale = np.array([2.0 / width, 2.0 / height])
     centre = 0.5 * (np.array([width, height]) - 1.0)
     normalised = (src_xy_NS2 - centre) * scale
@@ -122,7 +124,7 @@ def outside_count(src_xy_NS2: np.ndarray, width: int, height: int) -> np.ndarray
 
 
 class PatchSampler:
-    """The official patch sampling of one ensemble member (spec 4.2), CPU parameters + batched device part.
+    """The official patch sampling of one ensemble member (``Indoor6Patches``), CPU parameters + batched device part.
 
     Args:
         landmarks_xyz: (L, 3) world coordinates of this member's landmarks (channel order).
@@ -220,7 +222,8 @@ class PatchSampler:
 
     # -- CPU part ---------------------------------------------------------------------------------
     def draw_parameters(self, rng: np.random.Generator, item: int) -> PatchParameters:
-        """All random draws of train item ``item`` (spec 4.2). The same draws are made whatever the flags."""
+        """All random draws of train item ``item`` (``Indoor6Patches.__getitem__``). The same draws are made
+        whatever the flags."""
         Q, Rn, L = self.positives, self.randoms, self.num_landmarks
         # Distinct landmarks as the official permutation(L)[:4]; with L < Q repeats keep 8 patches per item.
         landmarks = rng.permutation(L)[:Q] if L >= Q else rng.integers(0, L, Q)

@@ -2,9 +2,9 @@
 
 Per item it opens and decodes the JPEG of every patch with PIL, resizes it, warps each positive patch on
 its own through its homography with ``grid_sample`` on the full image, and labels each patch separately
-(spec 4.2, 4.3). It replays the random parameters of :class:`sldstar.data.patches.PatchSampler`, so it
-serves two purposes: the tests assert that the fast path gives identical targets (and images up to
-interpolation rounding), and the training-input benchmark uses it as the baseline.
+(``utils/heatmap.py`` ``generate_heat_maps_gpu``). It replays the random parameters of
+:class:`sldstar.data.patches.PatchSampler`, so it serves two purposes: the tests assert that the fast path gives
+identical targets (and images up to interpolation rounding), and the training-input benchmark uses it as the baseline.
 It deliberately shares no geometry code with the fast path beyond :mod:`sldstar.geometry`.
 """
 

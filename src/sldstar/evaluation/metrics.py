@@ -1,4 +1,4 @@
-"""Localization and detection metrics (spec 7 "Metrics", paper Tables 1-4).
+"""Localization and detection metrics (official ``inference.py``: ``inference``, ``compute_error``; paper Tables 1-4).
 
 Pose errors follow the paper and the official code: rotation error
 dR = arccos((tr(R_gt^T R_est) - 1) / 2) in degrees, translation error dt = ||C_est - C_gt|| (camera-centre
@@ -161,7 +161,7 @@ def detection_errors(uv_det_D2, landmark_uv_gt_D2, landmark_cam_D3, K) -> tuple[
     Returns:
         pixel_err_px (D,): ||uv_gt - uv_det|| (inf where P is behind the camera, whose projection is
         meaningless), and angular_err_deg (D,): angle between the detected bearing K^-1 [u, v, 1] and the
-        ground-truth direction P (the official checkpoint-selection metric, spec 6).
+        ground-truth direction P (the official checkpoint-selection metric, ``train.py`` ``train_patches``).
     """
     uv = np.asarray(uv_det_D2, dtype=np.float64)
     uv_gt = np.asarray(landmark_uv_gt_D2, dtype=np.float64)

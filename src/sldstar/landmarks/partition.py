@@ -1,12 +1,12 @@
-"""Split an ordered landmark set into balanced parts, one per ensemble member (paper 3DV'24, spec 2.4, 8).
+"""Split an ordered landmark set into balanced parts, one per ensemble member (paper 3DV'24, docs/official_code.md §12).
 
 Every criterion returns a disjoint cover of the global landmark ids 0..N-1 with part sizes
 ``N // b`` or ``N // b + 1`` (the first ``N % b`` blocks are the larger ones for "default"). Each part
 is sorted ascending (so it keeps the saliency order of the landmark file) and the parts are ordered by
 their smallest id, so part 0 always holds landmark 0. Results are deterministic per ``seed``.
 
-- ``default``: contiguous blocks 0..a-1, a..2a-1, ... (the official scheme; spec 8 requires it for
-  the official experiment files).
+- ``default``: contiguous blocks 0..a-1, a..2a-1, ... (the official scheme; ``local_inference.py`` requires it
+  for the official experiment files).
 - ``random``: a seeded permutation cut into blocks.
 - ``kmeans``: k-means on the 3D positions (k-means++ seeding, Lloyd), then rebalanced to exact sizes by
   a min-cost assignment of points to clusters with size bounds, alternated with centroid updates until

@@ -1,6 +1,6 @@
 """Scene-landmark selection from an SfM model: per-point statistics, saliency, and the greedy spread.
 
-Implements spec section 2.1 (``utils/landmark_selection.py`` of the official 3dv24 branch) and the
+Implements ``utils/landmark_selection.py`` of the official 3dv24 branch (docs/official_code.md §2) and the
 SfM-track visibility of the same script, on plain arrays so that this module does no I/O.
 
 SfM model layout used throughout (P points, T observations, I SfM images):
@@ -13,10 +13,10 @@ SfM model layout used throughout (P points, T observations, I SfM images):
 - ``session`` (I,) int: capture-session id per SfM image (the integer before the first ``-`` of the
   Indoor-6 image name).
 
-Fixes of spec section 10 that apply here: the angular span uses the true viewing ray by default
+Fixes of the official code that apply here: the angular span uses the true viewing ray by default
 (``compat_angular_span`` restores the official ``R^T (X - t)``), and too few candidates raise
 :class:`NotEnoughLandmarkCandidatesError` instead of looping forever; the greedy is O(M log M) with a
-k-d tree instead of O(N*M) in Python (spec 10.7).
+k-d tree instead of O(N*M) in Python.
 """
 
 from __future__ import annotations
@@ -71,7 +71,8 @@ class NotEnoughLandmarkCandidatesError(LandmarkSelectionError):
 
 @dataclass
 class SelectionConfig:
-    """Selection constants (spec 2.1; defaults are the 3dv24 branch). Plain fields: they are Hydra keys.
+    """Selection constants (``utils/landmark_selection.py``; defaults are the 3dv24 branch). Plain fields: they are
+    Hydra keys.
 
     - ``min_track_length``: keep points with track length n > this (strict, as the official code).
     - ``max_depth_mean``: keep points with mean depth < this, in metres (and > 0, see candidate_mask).
@@ -102,7 +103,7 @@ class SelectionConfig:
 
 @dataclass(frozen=True)
 class PointStatistics:
-    """Per-point statistics (spec 2.1), all arrays of shape (P,).
+    """Per-point statistics (``ComputePerPointDepth``, ``...TimeSpan``, ``...AngularSpan``), all arrays of shape (P,).
 
     ``track_length`` number of observations n (duplicates kept); ``depth_mean``/``depth_std`` mean and
     population std of the camera-frame depth ``(R_i X + t_i)_z`` in metres (NaN for n = 0);
@@ -178,7 +179,7 @@ def _check_model(xyz, track_offsets, track_images, R, t, session):
 
 def point_statistics(xyz, track_offsets, track_images, R, t, session, *,
                      compat_angular_span: bool = False) -> PointStatistics:
-    """Depth, timespan and angular-span statistics of every SfM point (spec 2.1), vectorised.
+    """Depth, timespan and angular-span statistics of every SfM point (``utils/landmark_selection.py``), vectorised.
 
     Angular span: with unit rays b_i (one per observation), H = mean_i(I - b_i b_i^T) and its
     eigenvalues lmin <= lmax, span = arccos(clip(1 - 2 lmin / lmax, 0, 1)). For two rays at angle
@@ -231,10 +232,12 @@ def point_statistics(xyz, track_offsets, track_images, R, t, session, *,
 
 
 def saliency_score(stats: PointStatistics, max_session: int | None) -> np.ndarray:
-    """Saliency (spec 2.1): min(1, std/mean) + 0.25 log2(n) + timespan/max_session + angular_span, (P,).
+    """Saliency (``utils/landmark_selection.py``): min(1, std/mean) + 0.25 log2(n) + timespan/max_session +
+    angular_span, (P,).
 
     ``max_session`` is the number of distinct sessions over all images of the model; ``None`` drops the
-    timespan term (the variant of spec 2.2). Points without observations get -inf (never selected).
+    timespan term (the variant of ``utils/select_additional_landmarks.py``). Points without observations get
+    -inf (never selected).
     """
     if max_session is not None and (not isinstance(max_session, int | np.integer) or max_session < 1):
         raise LandmarkSelectionError(f"max_session must be a positive integer or None, got {max_session!r}")
@@ -262,7 +265,7 @@ def _filter_masks(stats: PointStatistics, cfg: SelectionConfig) -> dict[str, np.
 
 
 def candidate_mask(stats: PointStatistics, cfg: SelectionConfig | None = None) -> np.ndarray:
-    """Points that may become landmarks (spec 2.1), (P,) bool.
+    """Points that may become landmarks (``utils/landmark_selection.py``), (P,) bool.
 
     n > min_track_length, 0 < depth_mean < max_depth_mean, angular_span > min_angular_span and
     timespan >= min_timespan. The ``depth_mean > 0`` part is ours: the official code has no lower bound,
@@ -302,7 +305,8 @@ def _check_num_landmarks(num_landmarks) -> None:
 
 def select_landmarks(xyz, scores, candidates, num_landmarks: int,
                      cfg: SelectionConfig | None = None) -> np.ndarray:
-    """Greedy spatially spread selection (spec 2.1 steps 1-4); returns (N,) point indices in selection order.
+    """Greedy spatially spread selection (``utils/landmark_selection.py``); returns (N,) point indices in selection
+    order.
 
     Candidates (``candidates``: (P,) bool mask) are ranked by ``scores`` (P,) descending; ties keep the
     lower point index first (stable sort; the official unstable ``argsort`` promises no tie order).
@@ -356,7 +360,7 @@ def select_landmarks(xyz, scores, candidates, num_landmarks: int,
 
 def select_from_model(xyz, track_offsets, track_images, R, t, session, num_landmarks: int,
                       cfg: SelectionConfig | None = None) -> tuple[np.ndarray, PointStatistics]:
-    """Statistics -> saliency -> candidate filter -> greedy (spec 2.1): the pipeline's entry point.
+    """Statistics -> saliency -> candidate filter -> greedy (docs/official_code.md §2): the pipeline's entry point.
 
     Returns (indices (N,) into ``xyz`` in selection order, the statistics of all P points).
     ``max_session`` is the number of distinct sessions over all SfM images, as in the official code.
@@ -382,7 +386,7 @@ def select_from_model(xyz, track_offsets, track_images, R, t, session, num_landm
 
 
 def sfm_visibility(selected, track_offsets, track_images, image_to_frame, num_frames: int) -> np.ndarray:
-    """Visibility from SfM tracks (spec 2.1 outputs), (N, num_frames) bool.
+    """Visibility from SfM tracks (``SaveLandmarksAndVisibilityMask``), (N, num_frames) bool.
 
     Landmark i (SfM point ``selected[i]``) is visible in frame j iff its track contains an SfM image k
     with ``image_to_frame[k] == j``; ``image_to_frame`` (I,) holds -1 for SfM images not in the scene

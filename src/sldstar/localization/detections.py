@@ -1,10 +1,10 @@
 """Heatmaps -> landmark detections: peak value, sub-pixel 2D position, detected flag, PnP weight.
 
 A detector outputs one heatmap per landmark at output stride ``ds``. Heatmap cell (i, j) (row i, column j)
-corresponds to input pixel (x, y) = (ds * j, ds * i): there is no half-pixel offset (spec 4.3), so a
+corresponds to input pixel (x, y) = (ds * j, ds * i): there is no half-pixel offset (``generate_heat_maps_gpu``), so a
 sub-pixel cell position (x_cell, y_cell) maps to input pixels by a plain multiplication by ds.
 
-Three sub-pixel methods (spec 7 "Detection and sub-pixel location", 9 "Sub-pixel step", 11):
+Four sub-pixel methods (docs/official_code.md §8):
 
 - ``"window"`` (the paper's method, default): value-weighted mean of the cell coordinates over a
   ``window x window`` patch centred at the argmax; negative heatmap values are clipped to 0 before
@@ -37,7 +37,7 @@ import torch
 DETECTION_METHODS = ("window", "square_window", "quadratic", "global_centroid")
 WINDOW_METHODS = ("window", "square_window")
 
-# Official 3dv24 centroid denominator guard (spec 7 step 4); kept only in the compat method.
+# Official 3dv24 centroid denominator guard (``inference.py`` ``inference``); kept only in the compat method.
 _OFFICIAL_CENTROID_EPS = 1e-4
 
 
@@ -188,7 +188,7 @@ def _quadratic_peak(heat_BLHW: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
 
 
 def _official_global_centroid(heat_BLHW: torch.Tensor, threshold: float):
-    """Official 3dv24 detection (spec 7 steps 1-4): peak v, detected flag and whole-map centroid (x, y)."""
+    """Official 3dv24 detection (``inference.py`` ``inference``): peak v, detected flag, whole-map centroid (x, y)."""
     _, _, H, W = heat_BLHW.shape
     peak = heat_BLHW.amax(dim=(-2, -1))
     squared = torch.where(heat_BLHW > threshold, heat_BLHW, torch.zeros_like(heat_BLHW)) ** 2

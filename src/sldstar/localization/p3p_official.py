@@ -1,6 +1,6 @@
 """The official SLD* pose solver (3dv24 ``P3PKe_Ransac`` + ``RunPnPNL``), as reference and compat mode.
 
-What it does (spec 7 "Pose", 11):
+What it does (``utils/pnp.py``; docs/official_code.md §9):
 
 - 125 RANSAC iterations, no early exit. Each draws the 4 correspondences with the largest
   ``exp(w_i) * U_i(0, 1)`` (weighted random sampling, not PROSAC), solves P3P (Ke & Roumeliotis, CVPR'17,
@@ -33,7 +33,7 @@ OFFICIAL_ITERATIONS = 125
 OFFICIAL_COS_TOLERANCE = 1e-3  # tau: inlier iff 1 - cos(angle) < tau
 OFFICIAL_HUBER_SCALE = 1e-3  # least_squares f_scale, in unit-bearing units
 SAMPLE_SIZE = 4
-# Degeneracy guards of the official P3P (spec 7): |w1 - w2|, |b1 x b2|, |k3 . b3|, delta.
+# Degeneracy guards of the official P3P (``utils/pnp.py`` ``P3PKe``): |w1 - w2|, |b1 x b2|, |k3 . b3|, delta.
 _P3P_DEGENERACY_EPS = 1e-4
 
 

@@ -12,7 +12,7 @@ and the solver uses them twice, as the paper does:
    under the refined pose and the refinement repeated until they stop changing (at most 3 rounds).
 
 ``method="official"`` runs the official 3dv24 baseline instead (weighted-sampling P3P RANSAC in bearing
-space + scipy refinement, :mod:`sldstar.localization.p3p_official`, spec 7). ``method="poselib"`` uses
+space + scipy refinement, :mod:`sldstar.localization.p3p_official`). ``method="poselib"`` uses
 PoseLib's LO-RANSAC with progressive sampling when the optional ``poselib`` package is installed.
 
 Every solver failure (too few matches, NaNs, degenerate geometry, RANSAC finding nothing) is returned as a
@@ -61,7 +61,7 @@ class SolverConfig:
             progressive sampling + our weighted refinement) or "official" (the 3dv24 P3P baseline).
         ransac_threshold_px: RANSAC inlier threshold on the reprojection error, pixels of the image the
             detections live in. 4 px at 640x352 (f ~ 450-550 px) is ~0.5 deg: about 2.5x the median
-            detection error of the released models (1.6 px, spec 7), far tighter than the official
+            detection error of the released models (1.6 px on scene6, official README), far tighter than the official
             2.56 deg (tau = 1e-3, ~20 px).
         ransac_threshold_deg: if set, overrides ``ransac_threshold_px`` with an angular threshold,
             converted through the mean focal length: px = f * tan(deg).
@@ -146,7 +146,7 @@ class PoseResult:
         R: (3, 3) cam_from_world rotation (NaN when not successful).
         t: (3,) cam_from_world translation in metres (NaN when not successful).
         inliers: (D,) bool over the input matches: reprojection error below the RANSAC threshold under
-            the returned pose ("official": the fixed bearing-test inlier set of its RANSAC, spec 7).
+            the returned pose ("official": the fixed bearing-test inlier set of its RANSAC, ``P3PKe_Ransac``).
         num_inliers: inliers.sum().
         reason: empty on success, otherwise why it failed.
         timings: seconds spent in "ransac" and "refine".
@@ -486,7 +486,7 @@ def solve_pose(uv_D2, xyz_D3, K, weights_D, cfg: SolverConfig | None = None) -> 
 
 def _solve_official(uv: np.ndarray, xyz: np.ndarray, K: np.ndarray, weights: np.ndarray,
                     cfg: SolverConfig, timings: dict):
-    """The official baseline in bearing space; inliers are its fixed RANSAC inlier set (spec 7)."""
+    """The official baseline in bearing space; inliers are its fixed RANSAC inlier set (``utils/pnp.py``)."""
     rays = bearings(uv, K)
     start = time.perf_counter()
     R, t, inliers = p3p_official.official_ransac(rays, xyz, weights, np.random.default_rng(cfg.seed),

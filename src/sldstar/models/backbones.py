@@ -1,11 +1,11 @@
-"""timm feature backbones with a chosen output stride (spec section 5.1).
+"""timm feature backbones with a chosen output stride (official ``models/blocks.py`` ``_make_encoder``).
 
 ``build_backbone`` wraps ``timm.create_model(name, features_only=True, out_indices=(-1,))`` and returns a
 ``FeatureBackbone`` whose forward gives only the LAST feature map, (B, C, ceil(H/ds), ceil(W/ds)).
 
 Two ways to reach an output stride ``ds`` smaller than the network's native one (32 for CNNs):
 
-- ``"surgery"`` (the official SLD* way, spec 5.1): set the stride of the downsampling blocks to 1 and add NO
+- ``"surgery"`` (the official SLD* way, ``_make_encoder``): set the stride of the downsampling blocks to 1 and add NO
   dilation (the receptive field, counted in input pixels, shrinks). Like the official code it keeps the native
   strides up to 1/4 and removes the EARLIEST downsamplings after that point, keeping the later ones: for
   EfficientNet-Lite0 at ds = 8 the stride-8 stage (official ``layer2``) and the stride-16 stage (``layer3``) lose
@@ -56,8 +56,8 @@ STRIDE_MODES = ("surgery", "surgery_late", "dilation")
 # Hugging Face / torch hub cache), ``none`` a random initialisation.
 PRETRAINED_MODES = ("imagenet", "hub", "none")
 
-# The official SLD* code keeps the native strides of the network up to this reduction (its ``layer1``, spec 5.1)
-# and removes strides only after it.
+# The official SLD* code (``models/blocks.py`` ``_make_encoder``) keeps the native strides of the network up to this
+# reduction (its ``layer1``) and removes strides only after it.
 _OFFICIAL_PROTECTED_REDUCTION = 4
 
 # How long the reachability probe of the weights host may take before we call the host unreachable (seconds).

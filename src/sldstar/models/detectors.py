@@ -3,10 +3,11 @@
 Both are plain ``nn.Module``s built from plain hyper-parameters, so that ``build_detector(**model.config)``
 rebuilds the same network (a LightningModule saves ``config`` as its hparams). Input: images (B, 3, H, W), float
 RGB in [0, 1]. Output: raw heatmaps (B, L, ceil(H / s), ceil(W / s)) with ``s = model.output_stride``; heatmap
-pixel (i, j) is the input pixel (s * j, s * i) as the official code maps it (spec 7, step 5).
+pixel (i, j) is the input pixel (s * j, s * i) as the official code maps it (``inference.py``
+``inference``).
 
-- ``SLDStar`` (spec 5): EfficientNet-Lite0, stride surgery to 1/8 (320 ch), 4 x 80 dilated branches, a 1x1
-  conv to L maps, no upsampling. 2,958,848 + 922,560 + 321 L parameters (3,921,533 for L = 125).
+- ``SLDStar`` (official ``EfficientNetSLD``): EfficientNet-Lite0, stride surgery to 1/8 (320 ch), 4 x 80 dilated
+  branches, a 1x1 conv to L maps, no upsampling. 2,958,848 + 922,560 + 321 L parameters (3,921,533 for L = 125).
   ``SLDPublic`` (architecture ``sld_public``) is that network at 4x output stride: the public EfficientNet "SLD"
   of the official repository's branch main (the paper's Table 4 row "SLD (public, 300)").
 - ``SLD`` (paper sec. 3): ResNet-18 features at 1/4 with 512 channels, 4 x 128 dilated branches, a 1x1 conv to
@@ -106,7 +107,8 @@ class _Detector(nn.Module):
 
 
 class SLDStar(_Detector):
-    """SLD* (spec 5): backbone features at 1/8 -> DilatedHead -> 1x1 conv -> L raw heatmaps, no upsampling.
+    """SLD* (official ``EfficientNetSLD``): backbone features at 1/8 -> DilatedHead -> 1x1 conv -> L raw heatmaps,
+    no upsampling.
 
     ``output_activation="sigmoid"`` puts a sigmoid after the 1x1 conv (for ``optim.loss=focal``; not official).
 
@@ -175,7 +177,7 @@ class SLDPublic(SLDStar):
 
 
 class SLD(_Detector):
-    """The SLD baseline (paper sec. 3, spec 11): features at 1/4 -> dilated head -> 1x1 conv -> low-res
+    """The SLD baseline (paper sec. 3, docs/official_code.md §6): features at 1/4 -> dilated head -> 1x1 conv -> low-res
     heatmaps at 1/4 -> learned x2 upsampling (UpsamplingHead) -> heatmaps at 1/2.
 
     ``output_stride`` (the constructor argument) is the stride of the BACKBONE features (4); the attribute
@@ -318,8 +320,9 @@ def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
 # ----------------------------------------------------------------------------------------------------------------
 # released checkpoints of the official code
 
-# Official EfficientNetSLD key prefix -> SLDStar key prefix (spec 5.1 table and 5.2 key list). The official
-# backbone is geffnet tf_efficientnet_lite0 cut into layer1..4; ``layer1.2`` is its parameter-free ReLU6.
+# Official EfficientNetSLD key prefix -> SLDStar key prefix. The official backbone is geffnet tf_efficientnet_lite0
+# cut into layer1..4 (``models/blocks.py`` ``_make_efficientnet_backbone``); ``layer1.2`` is its parameter-free
+# ReLU6.
 _OFFICIAL_PREFIXES = (
     ("pretrained.layer1.0.", "backbone.body.conv_stem."),
     ("pretrained.layer1.1.", "backbone.body.bn1."),
@@ -337,7 +340,7 @@ _OFFICIAL_ASPP = re.compile(r"^aspp\.0\.aspp_d(\d+)\.(.*)$")
 
 def convert_official_state_dict(state_dict: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """Rename the keys of an official ``EfficientNetSLD`` state_dict (e.g. a released ``model-best_median.ckpt``)
-    to those of ``SLDStar(backbone="tf_efficientnet_lite0", dilations=(1, 2, 3, 4))`` (spec 5.2).
+    to those of ``SLDStar(backbone="tf_efficientnet_lite0", dilations=(1, 2, 3, 4))``.
 
     The official head's ``aspp_d<k>`` is the branch of the k-th dilation. A ``module.`` prefix (DataParallel) is
     dropped. Keys of the unused resolution-2 head (``heatmap_*_res2``, only saved when ds = 2) or any other

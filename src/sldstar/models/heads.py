@@ -1,4 +1,5 @@
-"""Detector heads: the dilated-convolution block, the 1x1 heatmap output and SLD's upsampling head (spec 5.2)."""
+"""Detector heads: the dilated-convolution block, the 1x1 heatmap output and SLD's upsampling head
+(official ``models/efficientlitesld.py``)."""
 
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ def as_dilations(dilations: Sequence[int]) -> tuple[int, ...]:
 
 
 class DilatedHead(nn.Module):
-    """Parallel dilated 3x3 convolutions, concatenated (the official ``ASPP``, spec 5.2).
+    """Parallel dilated 3x3 convolutions, concatenated (the official ``ASPP``).
 
     Each branch is ``Conv2d(in_ch -> branch_ch, 3x3, dilation d, padding d, bias) -> BN(eps 1e-5) -> ReLU``;
     there is no image-pooling branch and no projection conv, so the output has ``branch_ch * len(dilations)``
@@ -97,7 +98,7 @@ class HeatmapOutput(nn.Module):
 
 
 class UpsamplingHead(nn.Module):
-    """SLD's learned x2 upsampling of the low-resolution heatmaps (paper sec. 3, spec 5.2 ``out['2']``).
+    """SLD's learned x2 upsampling of the low-resolution heatmaps (paper sec. 3; ``EfficientNetSLD``'s ``out['2']``).
 
     The official code's resolution-2 head: the head features and the low-res heatmaps are concatenated,
     ``ConvTranspose2d(feature_ch + L -> hidden_ch, k4, s2, p1, no bias) -> BN -> ReLU -> Conv1x1(hidden_ch -> L,

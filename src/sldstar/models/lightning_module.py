@@ -1,10 +1,10 @@
 """The LightningModule that trains one ensemble member (one detector for one part of the landmarks).
 
-Loss and optimiser follow the official recipe (spec section 6) by default: the SUM of squared heatmap errors over
-every map that is not masked (maps of landmarks inside the patch but labelled not visible are excluded), AdamW
-(lr 1e-3, eps 1e-4, weight decay 0.01), StepLR 40 epochs x 0.5 down to 5e-5. Validation runs the detector on full
-val images and reports the official selection metric, the median bearing angular error of the detections
-(``val/median_angular_error_deg``), plus detection rates; the best checkpoint is chosen on the former.
+Loss and optimiser follow the official recipe (``train.py`` ``train_patches``) by default: the SUM of squared
+heatmap errors over every map that is not masked (maps of landmarks inside the patch but labelled not visible are
+excluded), AdamW (lr 1e-3, eps 1e-4, weight decay 0.01), StepLR 40 epochs x 0.5 down to 5e-5. Validation runs
+the detector on full val images and reports the official selection metric, the median bearing angular error of
+the detections (``val/median_angular_error_deg``), plus detection rates; the best checkpoint is chosen on the former.
 
 A checkpoint holds everything needed to use it alone (``LandmarkDetectorModule.load_from_checkpoint(path)``):
 the network hyper-parameters, the global landmark ids of its channels and their 3D coordinates, the input size,

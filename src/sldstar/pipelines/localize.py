@@ -315,7 +315,7 @@ def write_colmap_poses(model_dir: Path, scene, frame_ids: np.ndarray, R: np.ndar
 
 
 def metrics_table(scene_name: str, m: dict) -> str:
-    """The official console table (spec 7, 'Outputs'), plus timing."""
+    """The official console table (official ``main.py --action test``), plus timing."""
     head = ("| scene | median trans (cm) | median rot (deg) | 1cm1deg | 2cm2deg | 5cm5deg | 10cm10deg | 5deg | "
             "median px err | median ang err (deg) | detections/img | time/img (s) |")
     sep = "|" + "---|" * 12

@@ -6,7 +6,7 @@ module, so an upgrade is fixed here.
 
 - :class:`SfMModel`: a sparse model as flat NumPy arrays (points, CSR tracks, per-image pose and camera).
 - :func:`read_model` / :func:`write_model`: COLMAP model folders (``.bin`` or ``.txt`` in, ``.bin`` out; also
-  the legacy three-file layout of Indoor-6's ``indoor6-colmap/<scene>-tr/sparse/0``, spec section 1.7).
+  the legacy three-file layout of Indoor-6's ``indoor6-colmap/<scene>-tr/sparse/0``, docs/official_code.md §1).
 - :func:`reconstruct_with_known_poses`: SIFT features, pose-guided pair selection, matching, geometric
   verification and triangulation with the given poses held fixed.
 - :func:`undistort_model`: COLMAP image undistortion, so a distorted model becomes PINHOLE.
@@ -651,7 +651,7 @@ def reconstruct_with_known_poses(
     2. SIFT extraction, at most ``max_num_features`` per image. ``first_octave=-1`` (COLMAP's default)
        first doubles the image; 0 works at the native resolution, ~3x faster, but on the synthetic default
        scene gives 2.7x fewer 3D points and 2.3x fewer with tracks longer than 25 (what landmark
-       selection needs, spec section 2.1);
+       selection needs, docs/official_code.md §2);
     3. matching of the pairs from :func:`select_image_pairs` (``num_neighbors``, ``max_view_angle_deg``);
     4. verification guided by the known poses: a match is kept if it lies within ``max_epipolar_error_px``
        of the epipolar line the poses predict (no RANSAC, so a pair that sees a single wall is not mistaken

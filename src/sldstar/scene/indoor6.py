@@ -1,6 +1,6 @@
 """Read and write the Indoor-6 scene layout exactly as the official SLD code expects it.
 
-Layout (spec section 1)::
+Layout (official ``dataloader/indoor6.py``, docs/official_code.md §1)::
 
     <root>/indoor6-colmap/<scene>-tr/sparse/0/{cameras,images,points3D}.bin   SfM of the train images
     <root>/<scene>/images/image-XXXXXX.color.jpg        RGB image

@@ -1,7 +1,7 @@
 """Landmark visibility labels: depth alignment to SfM, TSDF mesh, mesh ray-cast visibility, the official
 depth + normal procedure, and label-quality metrics.
 
-Pipeline (paper "Landmark Visibility Estimation", spec sections 3 and 9)::
+Pipeline (paper "Landmark Visibility Estimation", docs/official_code.md §3)::
 
     align_depths(mono depth, SfM observations) -> per-image affine (a, b), kept images
     fuse_tsdf(a * d_mono + b of the kept images)   -> mesh (write_mesh / read_mesh)

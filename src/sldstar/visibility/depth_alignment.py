@@ -1,12 +1,12 @@
 """Register per-image (monocular) depth maps to the SfM model by a robust affine depth transform.
 
-The paper (spec section 9, "Dense visibility") registers DPT depth to the sparse SfM points with a robust
+The paper (3DV'24 section 3.3, docs/official_code.md §3) registers DPT depth to the sparse SfM points with a robust
 affine fit, prunes SfM points seen in fewer than 50 images and images with too few points, and drops
-images whose mean depth residual after alignment exceeds 5 cm. The official code's (commented-out)
-generator of ``*.scaled_depth.npy`` fits ``d_scaled = a * d_mono + b`` by plain least squares against
-SfM depths with ``z < 15 m`` whose projection lies within 5 px of the keypoint, needing >= 10 points
-(spec section 1.8). Here the fit is robust: a RANSAC over two-point samples (MSAC score, threshold in
-metres), then least squares on the inliers, re-selecting inliers and refitting a few times.
+images whose mean depth residual after alignment exceeds 5 cm. The official code's generator of
+``*.scaled_depth.npy`` (commented out in ``utils/generate_visibility_depth_normal.py``) fits
+``d_scaled = a * d_mono + b`` by plain least squares against SfM depths with ``z < 15 m`` whose projection lies
+within 5 px of the keypoint, needing >= 10 points. Here the fit is robust: a RANSAC over two-point samples (MSAC
+score, threshold in metres), then least squares on the inliers, re-selecting inliers and refitting a few times.
 
 This module also holds the camera-array validation and the depth-loader contract shared by the whole
 ``sldstar.visibility`` package:
@@ -192,7 +192,7 @@ class DepthAlignmentConfig:
     min_points_per_image: int = 20  # images with fewer usable SfM points are dropped ('too few points')
     max_mean_residual_m: float = 0.05  # paper: drop images whose mean |residual| after alignment exceeds 5 cm
     max_reprojection_error_px: float = 5.0  # official generator: keypoint within 5 px of the projection (1.8)
-    min_sfm_depth_m: float = 0.0  # SfM depth range used for the fit (official: z < 15 m, spec 1.8)
+    min_sfm_depth_m: float = 0.0  # SfM depth range used for the fit (official: z < 15 m)
     max_sfm_depth_m: float = 15.0
     ransac_iterations: int = 256
     inlier_threshold_m: float = 0.10

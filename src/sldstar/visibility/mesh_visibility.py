@@ -1,4 +1,4 @@
-"""Landmark visibility by ray casting a dense mesh (paper section "Occlusion Reasoning", spec section 3 / 9).
+"""Landmark visibility by ray casting a dense mesh (paper section "Occlusion Reasoning", docs/official_code.md §3).
 
 A landmark p is visible in image I iff
   1. it is in front of the camera, ``z = (R p + t)_z > min_depth_m``, and projects inside the image

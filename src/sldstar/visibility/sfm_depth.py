@@ -1,15 +1,16 @@
-"""The official code's depth + normal visibility procedure (spec section 3), as the ``sfm_depth`` label source.
+"""The official code's depth + normal visibility procedure (``utils/generate_visibility_depth_normal.py``), as the
+``sfm_depth`` label source.
 
-Stage 1 (only adds visibility, spec 3 "Stage 1"): a landmark becomes visible in an image with a depth map
+Stage 1 (only adds visibility, ``_depth.txt``): a landmark becomes visible in an image with a depth map
 if ``0.3 < z < 15 m``, it projects inside the image and ``|z - D[int(y), int(x)]| / z < 0.3``.
 
-Stage 2 (only removes visibility, spec 3 "Stage 2"): per landmark, ``n0 = -sum normalize(X - C_i)`` over its
+Stage 2 (only removes visibility, ``_depth_normal.txt``): per landmark, ``n0 = -sum normalize(X - C_i)`` over its
 SfM images; in each SfM image with a depth map whose 100 x 100 window around the projection lies inside the
 image, fit a plane to the back-projected window (smallest eigenvector of A A^T, A = [points; 1]) and add its
 world normal, sign-aligned with n0, into ``n_ref``; the landmark normal is ``normalize(n_ref)`` (n0 if
 n_ref = 0). Every stage-1 visibility whose ``normal . normalize(X - C) > -0.2`` is removed.
 
-``compat=True`` reproduces the official code, bugs included (spec 3 and 10.6):
+``compat=True`` reproduces the official code, bugs included (docs/official_code.md §3):
   - stage 1 projects with K scaled to the Indoor-6 resize rule at downsample 1 (1280x720 -> 1280x704) and
     bounds the projection by that size, while indexing the full-size depth map (only where the rule changes
     the image size);
@@ -37,7 +38,7 @@ from sldstar.visibility.depth_alignment import DepthDataError, DepthLoader, as_c
 
 @dataclass
 class SfmDepthConfig:
-    """Constants of the official procedure (spec 3; metres, pixels)."""
+    """Constants of the official procedure (``generate_visibility_depth_normal.py``; metres, pixels)."""
 
     min_depth_m: float = 0.3  # stage 1: 0.3 < z < 15 m
     max_depth_m: float = 15.0

@@ -1,4 +1,4 @@
-"""TSDF fusion of metric depth maps into a triangle mesh (paper: "TSDF fusion + isosurface", spec section 9).
+"""TSDF fusion of metric depth maps into a triangle mesh (paper: "TSDF fusion + isosurface", docs/official_code.md §3).
 
 Uses ``open3d.t.geometry.VoxelBlockGrid`` (a sparse voxel-block hash map that grows as needed). The legacy
 ``ScalableTSDFVolume`` is deliberately not used: it returns an empty mesh in open3d 0.20.

@@ -7,7 +7,7 @@ with a few percent of per-pixel noise and a smooth, low-frequency distortion. We
     d_mono  = (d_noisy - b) / a          a ~ U(depth_scale_range), b ~ U(depth_shift_range)
 
 with F a smooth unit-std noise field (features of a third of the image) and n white unit-std noise. The
-dense-mesh stage has to recover ``d_true ~ a * d_mono + b`` from the SfM points (spec section 1.8, paper
+dense-mesh stage has to recover ``d_true ~ a * d_mono + b`` from the SfM points (docs/official_code.md §3, paper
 section 3.3); the true (a, b) are kept in the ground-truth folder for tests.
 """
 

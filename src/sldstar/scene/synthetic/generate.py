@@ -1,11 +1,11 @@
-"""Generate a synthetic scene in the exact Indoor-6 layout (spec section 1), cached by its config hash.
+"""Generate a synthetic scene in the exact Indoor-6 layout (docs/official_code.md §1), cached by its config hash.
 
 What is written, for ``generate_scene(cfg, root, name)``::
 
     <root>/<name>/images/image-XXXXXX.color.jpg             640x360 JPEG (quality cfg.jpeg_quality)
-    <root>/<name>/images/image-XXXXXX.pose.txt              cam_from_world [R|t]        (spec 1.2)
-    <root>/<name>/images/image-XXXXXX.intrinsics.txt        "W H f cx cy 0 <s>-frameNNNNNN.jpg" (spec 1.3)
-    <root>/<name>/train_test_val.pkl, <name>_{train,val,test}.txt                    (spec 1.4, 1.1)
+    <root>/<name>/images/image-XXXXXX.pose.txt              cam_from_world [R|t]
+    <root>/<name>/images/image-XXXXXX.intrinsics.txt        "W H f cx cy 0 <s>-frameNNNNNN.jpg"
+    <root>/<name>/train_test_val.pkl, <name>_{train,val,test}.txt
     <root>/<name>/depth/image-XXXXXX.color.npy              simulated monocular depth (see depth.py)
     <root>/<name>/synthetic_config.json                     config + hash; written LAST (the cache marker)
     <root>/indoor6-colmap/<name>-tr/sparse/0/*.bin          SfM of the train images (real SIFT matching)

@@ -2,7 +2,7 @@
 
 Reported (and checked by the issue): the number of SfM points, their mean track length, their distance to
 the exact mesh, and how many of them, and of a landmark selection of ``num_landmarks`` points (the project's
-greedy selection, spec section 2.1), the exact mesh says are visible in each test image.
+greedy selection, official ``utils/landmark_selection.py``), the exact mesh says are visible in each test image.
 """
 
 from __future__ import annotations
@@ -14,7 +14,8 @@ from sldstar.scene.colmap import SfMModel
 from sldstar.scene.indoor6 import session_of
 
 #: Landmark-selection constants for a scene a few metres across: those of ``conf/scene/synthetic.yaml``
-#: (the official ones, spec 2.1, assume Indoor-6's thousands of images: track length > 25, radius 5 m).
+#: (the official ones, ``utils/landmark_selection.py``, assume Indoor-6's thousands of images: track length > 25,
+#: radius 5 m).
 SCENE_SCALE_SELECTION = {"min_track_length": 6, "max_depth_mean": 6.0, "min_angular_span": 0.15,
                          "initial_radius": 1.0}
 
