@@ -7,6 +7,7 @@
 # (solver.window=5, split=val, inference=batched, max_images=10); choosing a solver group (solver=official,
 # solver=prosac) replaces the run's whole solver settings by that group's, and keys set after it apply on top.
 defaults:
+  - hydra: default    # conf/hydra/default.yaml: run and sweep folders
   - paths: default
   - logger: csv
   - _self_
@@ -37,14 +38,3 @@ solver:                 # the keys of conf/solver/prosac.yaml (tests/test_evalua
   official_huber_scale: ???
 device: auto            # auto: cuda if available, else cpu (not a setting of the result)
 task: localize
-hydra:
-  job:
-    chdir: false
-    config:
-      override_dirname:
-        exclude_keys: [paths.data_dir, paths.models_dir, paths.cache_dir, run_dir, hydra.sweep.dir, hydra.run.dir]
-  run:
-    dir: outputs/${task}/${now:%Y-%m-%d_%H-%M-%S}
-  sweep:
-    dir: multirun/${task}/${now:%Y-%m-%d_%H-%M-%S.%f}
-    subdir: ${hydra.job.num}_${hydra.job.override_dirname}

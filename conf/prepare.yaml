@@ -1,5 +1,6 @@
 # python src/prepare.py: landmark selection, dense mesh, visibility labels (skips stages already done).
 defaults:
+  - hydra: default    # conf/hydra/default.yaml: run and sweep folders
   - paths: default
   - scene: synthetic
   - visibility: mesh
@@ -14,14 +15,3 @@ prepare:
   sources: [mesh, sfm, sfm_depth]
   label_quality: true
   pictures: true
-hydra:
-  job:
-    chdir: false
-    config:
-      override_dirname:
-        exclude_keys: [paths.data_dir, paths.models_dir, paths.cache_dir, run_dir, hydra.sweep.dir, hydra.run.dir]
-  run:
-    dir: outputs/${task}/${now:%Y-%m-%d_%H-%M-%S}
-  sweep:
-    dir: multirun/${task}/${now:%Y-%m-%d_%H-%M-%S.%f}
-    subdir: ${hydra.job.num}_${hydra.job.override_dirname}

@@ -1,6 +1,7 @@
 # python src/train.py [group=option ...] [key=value ...]
 # Prepares the scene if needed, trains every member of the ensemble, then evaluates the ensemble on the test split.
 defaults:
+  - hydra: default    # conf/hydra/default.yaml: run and sweep folders
   - paths: default
   - scene: synthetic
   - visibility: mesh
@@ -35,15 +36,3 @@ prepare:
   sources: [mesh, sfm, sfm_depth]   # visibility sources prepare computes (train needs only visibility.source)
   label_quality: true               # synthetic scenes: precision/recall of each source vs the ground truth
   pictures: true
-
-hydra:
-  job:
-    chdir: false
-    config:
-      override_dirname:
-        exclude_keys: [ensemble.member, logger, trainer.enable_progress_bar, paths.data_dir, paths.models_dir, paths.cache_dir, hydra.sweep.dir, hydra.run.dir]
-  run:
-    dir: outputs/${task}/${now:%Y-%m-%d_%H-%M-%S}
-  sweep:
-    dir: multirun/${task}/${now:%Y-%m-%d_%H-%M-%S.%f}
-    subdir: ${hydra.job.num}_${hydra.job.override_dirname}

@@ -1,10 +1,12 @@
 """Every ablation preset composes into the intended jobs (the paper's grids), and every job's config composes."""
 
 import itertools
+import re
 
 import pytest
 from conftest import CONF
 from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 
 from sldstar.pipelines.report import _sweep_values
 
@@ -116,3 +118,19 @@ def test_unknown_option_is_a_clear_error():
 
     with pytest.raises(ConfigCompositionException, match="partition"):
         _compose(["partition=spectral"])
+
+
+@pytest.mark.parametrize(("entry", "overrides"), [("train", []), ("prepare", []), ("localize", ["run_dir=x"])])
+def test_every_entry_point_has_the_shared_run_and_sweep_folders(entry, overrides):
+    """conf/hydra/default.yaml is the one Hydra block of train, prepare and localize: their run and sweep folders,
+    and the keys that stay out of a sweep job's folder name (where things are stored, which member, which logger)."""
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        hydra = compose(config_name=entry, overrides=overrides, return_hydra_config=True).hydra
+    raw = OmegaConf.to_container(hydra, resolve=False)
+    assert raw["job"]["chdir"] is False
+    assert raw["run"]["dir"] == "outputs/${task}/${now:%Y-%m-%d_%H-%M-%S}"
+    assert raw["sweep"] == {"dir": "multirun/${task}/${now:%Y-%m-%d_%H-%M-%S.%f}",
+                            "subdir": "${hydra.job.num}_${hydra.job.override_dirname}"}
+    assert re.fullmatch(rf"outputs/{entry}/\d{{4}}-\d\d-\d\d_\d\d-\d\d-\d\d", hydra.run.dir)
+    assert {"ensemble.member", "logger", "trainer.enable_progress_bar", "paths.data_dir", "paths.models_dir",
+            "paths.cache_dir", "run_dir"} <= set(hydra.job.config.override_dirname.exclude_keys)
