@@ -50,3 +50,35 @@ def test_quaternion_matches_rotation():
     R = g.quat_wxyz_to_matrix([1, 0.05, -0.02, 0.01])
     assert g.is_rotation(R)
     np.testing.assert_allclose(g.quat_wxyz_to_matrix([1, 0, 0, 0]), np.eye(3))
+
+
+def test_matrix_to_quaternion_inverts_quaternion_to_matrix():
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(1)
+    for q in rng.normal(size=(20, 4)):
+        q /= np.linalg.norm(q)
+        back = g.matrix_to_quat_wxyz(g.quat_wxyz_to_matrix(q))
+        np.testing.assert_allclose(back * np.sign(back[0] * q[0]), q, atol=1e-12)  # q and -q: one rotation
+    # scalar first: a rotation of 90 degrees about z is (cos 45, 0, 0, sin 45)
+    Rz = Rotation.from_euler("z", 90, degrees=True).as_matrix()
+    np.testing.assert_allclose(np.abs(g.matrix_to_quat_wxyz(Rz)), [np.sqrt(0.5), 0, 0, np.sqrt(0.5)], atol=1e-12)
+    assert np.isnan(g.matrix_to_quat_wxyz(np.full((3, 3), np.nan))).all()  # a failed pose writes NaNs
+
+
+def test_skew_is_the_cross_product_and_se3_exp_the_rodrigues_rotation():
+    from scipy.spatial.transform import Rotation
+
+    v, w = np.array([0.3, -1.2, 0.5]), np.array([2.0, 0.1, -0.7])
+    np.testing.assert_allclose(g.skew(v) @ w, np.cross(v, w))
+    for phi in (np.array([0.2, -0.4, 0.9]), np.array([1e-10, 0.0, -2e-10])):  # both branches (Taylor below 1e-8)
+        R, t = g.se3_exp(np.concatenate([[0.0, 0.0, 0.0], phi]))
+        np.testing.assert_allclose(R, Rotation.from_rotvec(phi).as_matrix(), atol=1e-12)
+        np.testing.assert_allclose(t, 0.0)
+    # a pure translation twist moves by rho; with a rotation, t = V rho (the left Jacobian of SO(3))
+    R, t = g.se3_exp(np.array([0.1, 0.2, 0.3, 0.0, 0.0, 0.0]))
+    np.testing.assert_allclose(R, np.eye(3))
+    np.testing.assert_allclose(t, [0.1, 0.2, 0.3])
+    phi = np.array([0.0, 0.0, np.pi / 2])
+    _, t = g.se3_exp(np.concatenate([[1.0, 0.0, 0.0], phi]))
+    np.testing.assert_allclose(t, [2 / np.pi, 2 / np.pi, 0.0], atol=1e-12)  # V = I + (1-cos)/th^2 W + ...

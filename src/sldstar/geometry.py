@@ -5,11 +5,14 @@ Conventions (as pycolmap and Indoor-6 use them):
   Indoor-6 ``*.pose.txt`` stores exactly ``[R | t]`` (the official code calls it ``C_T_G``).
 - Intrinsics ``K`` (3, 3) in pixels; a pixel coordinate ``(x, y)`` has x to the right and y down.
 - Units: metres for positions, degrees for angles in metrics.
+- Rotations: matrices (3, 3); quaternions (w, x, y, z), scalar first as COLMAP and the official code; twists
+  (translation, rotation vector) for the solver's updates.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 
 def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
@@ -102,6 +105,39 @@ def quat_wxyz_to_matrix(q) -> np.ndarray:
             [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
         ]
     )
+
+
+def matrix_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) -> unit quaternion (w, x, y, z) (COLMAP's order), or four NaNs for a non-finite R (a
+    failed pose)."""
+    R = np.asarray(R, dtype=np.float64)
+    if not np.all(np.isfinite(R)):
+        return np.full(4, np.nan)
+    return Rotation.from_matrix(R).as_quat(scalar_first=True)
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """The cross-product matrix [v]_x (3, 3) of a 3-vector: ``skew(v) @ w == np.cross(v, w)``."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def se3_exp(delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exponential map of a twist (rho (3), phi (3)) -> (R (3, 3), t (3,)); rho translation, phi rotation vector
+    (radians)."""
+    rho, phi = delta[:3], delta[3:]
+    theta = float(np.linalg.norm(phi))
+    W = skew(phi)
+    W2 = W @ W
+    if theta < 1e-8:
+        # Taylor expansions of the Rodrigues and left-Jacobian coefficients.
+        a, b, c = 1.0 - theta**2 / 6.0, 0.5 - theta**2 / 24.0, 1.0 / 6.0 - theta**2 / 120.0
+    else:
+        a = np.sin(theta) / theta
+        b = (1.0 - np.cos(theta)) / theta**2
+        c = (theta - np.sin(theta)) / theta**3
+    R = np.eye(3) + a * W + b * W2
+    V = np.eye(3) + b * W + c * W2
+    return R, V @ rho
 
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)):

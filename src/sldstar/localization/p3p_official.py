@@ -25,9 +25,8 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
 
-from sldstar.geometry import quat_wxyz_to_matrix
+from sldstar.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix
 
 OFFICIAL_ITERATIONS = 125
 OFFICIAL_COS_TOLERANCE = 1e-3  # tau: inlier iff 1 - cos(angle) < tau
@@ -207,7 +206,7 @@ def official_refine(
     Returns:
         The refined (R (3, 3), t (3,)).
     """
-    q0 = Rotation.from_matrix(R).as_quat(scalar_first=True)
+    q0 = matrix_to_quat_wxyz(R)
 
     def residuals(z: np.ndarray) -> np.ndarray:
         rotation = quat_wxyz_to_matrix(z[3:])  # normalises q, as the official code

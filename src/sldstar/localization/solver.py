@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from sldstar.geometry import bearings, is_rotation, project
+from sldstar.geometry import bearings, is_rotation, project, se3_exp
 from sldstar.localization import p3p_official
 
 SOLVER_METHODS = ("prosac", "poselib", "official")
@@ -203,28 +203,6 @@ def _robust_cost_and_weight(squared_px: np.ndarray, loss: str, scale: float):
     return scale * scale * np.log1p(ratio), 1.0 / (1.0 + ratio)
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def _se3_exp(delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exponential map of a twist (rho (3), phi (3)) -> (R, t); rho translation, phi rotation vector."""
-    rho, phi = delta[:3], delta[3:]
-    theta = float(np.linalg.norm(phi))
-    W = _skew(phi)
-    W2 = W @ W
-    if theta < 1e-8:
-        # Taylor expansions of the Rodrigues and left-Jacobian coefficients.
-        a, b, c = 1.0 - theta**2 / 6.0, 0.5 - theta**2 / 24.0, 1.0 / 6.0 - theta**2 / 120.0
-    else:
-        a = np.sin(theta) / theta
-        b = (1.0 - np.cos(theta)) / theta**2
-        c = (theta - np.sin(theta)) / theta**3
-    R = np.eye(3) + a * W + b * W2
-    V = np.eye(3) + b * W + c * W2
-    return R, V @ rho
-
-
 def refine_pose_weighted(
     R: np.ndarray,
     t: np.ndarray,
@@ -315,7 +293,7 @@ def refine_pose_weighted(
             except np.linalg.LinAlgError:
                 damping *= 10.0
                 continue
-            R_step, t_step = _se3_exp(step)
+            R_step, t_step = se3_exp(step)
             R_new, t_new = R_step @ R, R_step @ t + t_step
             new = evaluate(R_new, t_new)
             if new[0] < cost:

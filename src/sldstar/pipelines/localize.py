@@ -39,6 +39,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from sldstar.geometry import matrix_to_quat_wxyz
 from sldstar.io_utils import array_hash, atomic_path, atomic_write_text, config_hash, zip_problem
 from sldstar.localization.settings import DETECTION_KEYS, TOP_KEYS, EvaluationSettings, resolve_settings
 from sldstar.pipelines.artifacts import DIGESTS_FILE, FileDigests, plain_config
@@ -58,15 +59,6 @@ def resolve_device(device: str) -> str:
     if device == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
     return device
-
-
-def _rotmat_to_quat(R):
-    from scipy.spatial.transform import Rotation
-
-    if not np.all(np.isfinite(R)):
-        return np.full(4, np.nan)
-    x, y, z, w = Rotation.from_matrix(R).as_quat()
-    return np.array([w, x, y, z])
 
 
 RETIME_IMAGES = 8  # images re-timed when the detections come from the cache
@@ -272,7 +264,7 @@ def evaluate_ensemble(run_dir, settings: EvaluationSettings | dict | None = None
         atomic_write_text(out_dir / ENSEMBLE_POINTER, f"{ensemble_dir}\n")
     lines = [POSES_HEADER]
     for row, j in enumerate(frame_ids):
-        q, tt = _rotmat_to_quat(R_est[row]), t_est[row]
+        q, tt = matrix_to_quat_wxyz(R_est[row]), t_est[row]
         lines.append(f"{scene.image_names[j]} {int(success[row])} {rot_err[row]:.4f} {trans_err[row]:.4f} "
                      f"{num_det[row]} {num_inl[row]} " + " ".join(f"{v:.8f}" for v in (*q, *tt)))
     atomic_write_text(out_dir / "poses.txt", "\n".join(lines) + "\n")
