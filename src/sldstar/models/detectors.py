@@ -86,24 +86,49 @@ def _check_images(images: torch.Tensor) -> None:
 
 
 class _Detector(nn.Module):
-    """Shared bookkeeping: the constructor arguments as a plain, YAML-friendly ``config`` dict."""
+    """What both detectors share: the common constructor arguments checked, every argument remembered as a plain,
+    YAML-friendly ``config`` dict, the backbone and the input normalisation built.
+
+    A subclass's ``__init__`` names all its arguments (``build_detector`` reads that signature), passes them here
+    (its own ones in ``own``, already validated) and then builds its head on ``self.backbone``.
+    """
 
     architecture: str = ""
 
-    def _remember_config(self, arguments: Mapping) -> None:
-        config = {"architecture": self.architecture}
-        for key, value in arguments.items():
-            if isinstance(value, tuple):
-                value = list(value)  # lists survive YAML hparams files, tuples become !!python/tuple
-            elif isinstance(value, os.PathLike):
-                value = os.fspath(value)
-            config[key] = value
-        self._config = config
+    def __init__(self, *, num_landmarks: int, backbone: str, output_stride: int, dilations: Sequence[int],
+                 pretrained: str | bool, stride_mode: str, normalize_input: str, pretrained_file: str | None,
+                 output_activation: str, own: Mapping):
+        super().__init__()
+        self.num_landmarks = _positive_int(num_landmarks, "num_landmarks")
+        self.dilations = as_dilations(dilations)
+        self.output_activation = check_output_activation(output_activation)
+        arguments = dict(
+            num_landmarks=num_landmarks, backbone=backbone, output_stride=output_stride, dilations=self.dilations,
+            pretrained=pretrained_mode(pretrained, pretrained_file), stride_mode=stride_mode,
+            normalize_input=normalize_input, pretrained_file=pretrained_file, output_activation=output_activation,
+        )  # fmt: skip
+        self._config = _plain_config(self.architecture, {**arguments, **own})
+        self.backbone: FeatureBackbone = build_backbone(
+            backbone, pretrained=pretrained, output_stride=output_stride, stride_mode=stride_mode,
+            pretrained_file=pretrained_file,
+        )  # fmt: skip
+        self.normalize = InputNormalization(normalize_input, self.backbone.pretrained_cfg)
 
     @property
     def config(self) -> dict:
         """The constructor arguments (plus ``architecture``): ``build_detector(**model.config)`` rebuilds it."""
         return dict(self._config)
+
+
+def _plain_config(architecture: str, arguments: Mapping) -> dict:
+    config = {"architecture": architecture}
+    for key, value in arguments.items():
+        if isinstance(value, tuple):
+            value = list(value)  # lists survive YAML hparams files, tuples become !!python/tuple
+        elif isinstance(value, os.PathLike):
+            value = os.fspath(value)
+        config[key] = value
+    return config
 
 
 class SLDStar(_Detector):
@@ -133,25 +158,13 @@ class SLDStar(_Detector):
         pretrained_file: str | None = None,
         output_activation: str = "none",
     ):
-        super().__init__()
-        self.num_landmarks = _positive_int(num_landmarks, "num_landmarks")
-        dilations = as_dilations(dilations)
-        output_stride = self.heatmap_stride(output_stride)
-        self._remember_config(
-            dict(
-                num_landmarks=num_landmarks, backbone=backbone, output_stride=output_stride,
-                branch_channels=branch_channels, dilations=dilations,
-                pretrained=pretrained_mode(pretrained, pretrained_file), stride_mode=stride_mode,
-                normalize_input=normalize_input, pretrained_file=pretrained_file,
-                output_activation=output_activation,
-            )
+        super().__init__(
+            num_landmarks=num_landmarks, backbone=backbone, output_stride=self.heatmap_stride(output_stride),
+            dilations=dilations, pretrained=pretrained, stride_mode=stride_mode, normalize_input=normalize_input,
+            pretrained_file=pretrained_file, output_activation=output_activation,
+            own={"branch_channels": branch_channels},
         )  # fmt: skip
-        self.backbone: FeatureBackbone = build_backbone(
-            backbone, pretrained=pretrained, output_stride=output_stride, stride_mode=stride_mode,
-            pretrained_file=pretrained_file,
-        )  # fmt: skip
-        self.normalize = InputNormalization(normalize_input, self.backbone.pretrained_cfg)
-        self.head = DilatedHead(self.backbone.out_channels, branch_channels, dilations)
+        self.head = DilatedHead(self.backbone.out_channels, branch_channels, self.dilations)
         self.output = HeatmapOutput(self.head.out_channels, self.num_landmarks, output_activation)
         self.output_stride = self.heatmap_stride(self.backbone.output_stride)
 
@@ -210,26 +223,14 @@ class SLD(_Detector):
         pretrained_file: str | None = None,
         output_activation: str = "none",
     ):
-        super().__init__()
-        self.num_landmarks = _positive_int(num_landmarks, "num_landmarks")
         feature_channels = _positive_int(feature_channels, "feature_channels")
-        dilations = as_dilations(dilations)
-        check_output_activation(output_activation)
-        self._remember_config(
-            dict(
-                num_landmarks=num_landmarks, backbone=backbone, output_stride=output_stride,
-                feature_channels=feature_channels, branch_channels=branch_channels, dilations=dilations,
-                upsample=bool(upsample), upsample_channels=upsample_channels,
-                pretrained=pretrained_mode(pretrained, pretrained_file), stride_mode=stride_mode,
-                normalize_input=normalize_input, pretrained_file=pretrained_file,
-                output_activation=output_activation,
-            )
+        super().__init__(
+            num_landmarks=num_landmarks, backbone=backbone, output_stride=output_stride, dilations=dilations,
+            pretrained=pretrained, stride_mode=stride_mode, normalize_input=normalize_input,
+            pretrained_file=pretrained_file, output_activation=output_activation,
+            own={"feature_channels": feature_channels, "branch_channels": branch_channels,
+                 "upsample": bool(upsample), "upsample_channels": upsample_channels},
         )  # fmt: skip
-        self.backbone: FeatureBackbone = build_backbone(
-            backbone, pretrained=pretrained, output_stride=output_stride, stride_mode=stride_mode,
-            pretrained_file=pretrained_file,
-        )  # fmt: skip
-        self.normalize = InputNormalization(normalize_input, self.backbone.pretrained_cfg)
         if self.backbone.out_channels == feature_channels:
             self.adapter = nn.Identity()
         else:
@@ -238,7 +239,7 @@ class SLD(_Detector):
                 nn.BatchNorm2d(feature_channels),
                 nn.ReLU(inplace=True),
             )
-        self.head = DilatedHead(feature_channels, branch_channels, dilations)
+        self.head = DilatedHead(feature_channels, branch_channels, self.dilations)
         self.low_res_output = HeatmapOutput(self.head.out_channels, self.num_landmarks)
         self.upsampling = (
             UpsamplingHead(self.head.out_channels, self.num_landmarks, upsample_channels) if upsample else None
@@ -249,7 +250,6 @@ class SLD(_Detector):
         self.output_stride = self.heatmap_stride(self.feature_stride, upsample)
         # With a sigmoid output each returned map gets a per-landmark bias starting at the prior (the official
         # upsampling conv has no bias of its own); the upsampler still reads the raw low-resolution maps.
-        self.output_activation = output_activation
         if output_activation == "sigmoid":
             self.output_bias = nn.Parameter(torch.full((self.num_landmarks, 1, 1), SIGMOID_PRIOR_LOGIT))
 
