@@ -1,15 +1,42 @@
-"""Shared fixtures: a tiny synthetic scene (oracle SfM, for unit tests only) composed from the Hydra configs."""
+"""Shared fixtures, built once per test session and reused by every module that asks for them.
+
+- ``data_dir``: the session's data folder (a fresh temporary folder).
+- ``tiny_overrides``: the Hydra overrides of the tiny synthetic scene in ``data_dir`` (oracle SfM, for tests only).
+- ``tiny_prepared``: that scene generated and prepared (landmarks, mesh, all three label sources).
+- ``tiny_ensemble``: a TRAINED and evaluated 20x2 SLD* ensemble on that scene (``TrainedEnsemble``), in the
+  session's default models folder ``data_dir/models``. Tests that need a trained ensemble use this one instead of
+  training their own (training is most of the suite's time). It is shared, so never retrain, delete or edit its
+  members: to train more members beside it, or to change its files, ``tiny_ensemble.copy_to(models_dir)`` and work
+  on the copy. ``TINY_TRAINING`` are its training overrides; a job composed with them (and ``tiny_overrides``, or
+  ``tiny_training(...)``) has the same ensemble key, so it reuses these members instead of training them again, as
+  a rerun would (it rewrites ``ensemble.json`` with the same content and adds to ``predictions/``; test_report.py).
+- ``trained``: the same ensemble as the tuple (config, recall, run folder).
+- ``official_efficientnet_sld(L)``: the official network rebuilt from its module layout (random weights).
+
+Compose any entry point's config with ``compose_config("train" | "prepare" | "localize", overrides)``.
+"""
 
 from __future__ import annotations
 
 import os
+import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 os.environ.setdefault("WANDB_MODE", "offline")
+
+#: Training overrides of the shared tiny ensemble: one epoch of two steps of 2 patches of 32 px per member (seconds
+#: on a CPU), one validation image, the scene at full size (160 x 120), and detection threshold 0, so that the barely
+#: trained networks detect every landmark and an evaluation exercises the solver. Not an ensemble size: add
+#: ``ensemble=...``.
+TINY_TRAINING = ["trainer=cpu", "trainer.max_epochs=1", "trainer.limit_train_batches=2",
+                 "trainer.enable_progress_bar=false", "data.patch_size=32", "data.batch_size=2", "data.num_workers=0",
+                 "data.val_max_images=1", "scene.image_downsample=1", "solver.detection_threshold=0.0"]
 
 
 def compose_config(name: str, overrides: list[str]):
@@ -35,26 +62,55 @@ def tiny_prepared(tiny_overrides):
     return prepare_from_config(cfg)
 
 
+@dataclass(frozen=True)
+class TrainedEnsemble:
+    """The session's trained tiny ensemble (read-only; see the module docstring).
+
+    ``cfg`` the composed training config, ``run_dir`` the training run's folder (``metrics.json``, ``poses.txt``,
+    ``ensemble_dir.txt``), ``ensemble_dir`` the ensemble folder (``ensemble.json``, ``member_<k>/best.ckpt`` and
+    ``last.ckpt``, ``done.json``), ``recall`` what ``sldstar.pipelines.train.run`` returned.
+    """
+
+    cfg: DictConfig
+    run_dir: Path
+    ensemble_dir: Path
+    recall: float
+
+    def copy_to(self, models_dir: Path) -> Path:
+        """Copy the ensemble folder into ``models_dir`` where a job with ``paths.models_dir=<models_dir>`` finds it
+        (``<models_dir>/<scene>/<ensemble folder name>``), as an earlier job would have left it; returns the copy."""
+        target = Path(models_dir) / self.ensemble_dir.parent.name / self.ensemble_dir.name
+        shutil.copytree(self.ensemble_dir, target, ignore=shutil.ignore_patterns("predictions"))
+        return target
+
+
+def tiny_training(tiny_overrides: list[str], models_dir: Path, *extra: str, evaluate: bool = False) -> DictConfig:
+    """A training config on the tiny scene with the shared ensemble's training settings (``TINY_TRAINING``), its
+    models in ``models_dir``."""
+    return compose_config("train", [*tiny_overrides, f"paths.models_dir={models_dir}", *TINY_TRAINING,
+                                    f"evaluate={str(evaluate).lower()}", *extra])
+
+
 @pytest.fixture(scope="session")
-def trained(tiny_prepared, tiny_overrides, tmp_path_factory):
-    """A tiny ensemble (20 x 2, one fast_dev_run step per member) trained and evaluated by ``train.run``:
-    (config, recall, run folder). Its detection threshold is 0, so that the barely trained networks detect every
-    landmark and its evaluation exercises the solver."""
+def tiny_ensemble(tiny_prepared, tiny_overrides, data_dir, tmp_path_factory) -> TrainedEnsemble:
     from sldstar.pipelines.train import run
 
-    run_dir = tmp_path_factory.mktemp("run")
+    run_dir = tmp_path_factory.mktemp("tiny_ensemble_run")
+    # the session's default models folder: jobs started by the tests with the same settings reuse these members
+    cfg = tiny_training(tiny_overrides, data_dir / "models", "ensemble=20x2", evaluate=True)
     old = os.getcwd()
     os.chdir(run_dir)  # without Hydra the run directory is the working directory
-
-    overrides = [*tiny_overrides, "ensemble=20x2", "trainer=debug", "data.patch_size=32", "data.batch_size=2",
-                 "data.num_workers=0", "data.val_max_images=2", "scene.image_downsample=1",
-                 "solver.detection_threshold=0.0"]
     try:
-        cfg = compose_config("train", overrides)
         recall = run(cfg)
     finally:
         os.chdir(old)
-    return cfg, recall, run_dir
+    ensemble_dir = Path((run_dir / "ensemble_dir.txt").read_text().strip())
+    return TrainedEnsemble(cfg, run_dir, ensemble_dir, recall)
+
+@pytest.fixture(scope="session")
+def trained(tiny_ensemble) -> tuple:
+    """The shared ensemble as the tuple (config, recall, run folder)."""
+    return tiny_ensemble.cfg, tiny_ensemble.recall, tiny_ensemble.run_dir
 
 
 def official_efficientnet_sld(num_landmarks: int):

@@ -317,6 +317,7 @@ def room_images(tmp_path_factory):
     return image_dir, names, K, R, t
 
 
+@pytest.mark.slow  # SIFT, matching and triangulation of 12 rendered images
 def test_reconstruct_with_known_poses_on_rendered_room(room_images, tmp_path):
     image_dir, names, K, R, t = room_images
     order = np.arange(len(names))[::-1]  # not sorted: the output must follow the input order
@@ -349,6 +350,7 @@ def test_reconstruct_with_known_poses_on_rendered_room(room_images, tmp_path):
     assert (tmp_path / "work" / "timings.json").is_file()
 
 
+@pytest.mark.slow  # SIFT, matching and triangulation
 def test_reconstruct_with_one_shared_camera(room_images, tmp_path):
     """All images with the same K share one COLMAP camera (the other import path); a shorter run."""
     image_dir, names, K, R, t = room_images
@@ -361,8 +363,15 @@ def test_reconstruct_with_one_shared_camera(room_images, tmp_path):
     np.testing.assert_array_equal(model.K, np.broadcast_to(K[0], (5, 3, 3)))
 
 
-def test_reconstruct_errors(room_images, tmp_path):
-    image_dir, names, K, R, t = room_images
+def test_reconstruct_errors(tmp_path):
+    """Bad input is refused before any feature is extracted (blank 320x240 images are enough)."""
+    R, t = _ring_cameras(4, 0.6, 15.0)
+    K = np.stack([intrinsics_matrix(220.0, 220.0, 160.0, 120.0)] * 4)
+    image_dir = tmp_path / "images"
+    image_dir.mkdir()
+    names = [f"0-frame{k:06d}.png" for k in range(4)]
+    for name in names:
+        cv2.imwrite(str(image_dir / name), np.zeros((240, 320, 3), np.uint8))
     with pytest.raises(SceneFormatError, match="missing image file"):
         reconstruct_with_known_poses(image_dir, names[:3] + ["0-frame999999.png"], K[0], R[:4], t[:4], 320, 240,
                                      tmp_path / "w", tmp_path / "m", progress=False)

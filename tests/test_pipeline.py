@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import compose_config
+from conftest import compose_config, tiny_training
 
 
 def test_prepare_outputs_and_second_run_does_no_work(tiny_prepared, tiny_overrides, caplog):
@@ -36,14 +36,15 @@ def test_selection_config_change_gives_new_landmark_file(tiny_prepared, tiny_ove
     assert path != tiny_prepared.landmarks_path and path.exists()
 
 
-def test_train_writes_ensemble_and_metrics(trained):
+def test_train_writes_ensemble_and_metrics(tiny_ensemble):
     from pathlib import Path
 
     from sldstar.evaluation.metrics import METRIC_KEYS
 
-    cfg, recall, run_dir = trained
+    cfg, recall, run_dir = tiny_ensemble.cfg, tiny_ensemble.recall, tiny_ensemble.run_dir
     # other test modules train into the same session data folder, so find this run's ensemble by its pointer
     ens = Path((run_dir / "ensemble_dir.txt").read_text().strip())
+    assert ens == tiny_ensemble.ensemble_dir
     assert ens.parent == Path(cfg.paths.models_dir) / cfg.scene.name
     assert ens.name.startswith("sldstar-20x2-default-mesh")
     manifest = json.loads((ens / "ensemble.json").read_text())
@@ -56,13 +57,13 @@ def test_train_writes_ensemble_and_metrics(trained):
     assert metrics["num_members"] == 2 and metrics["num_landmarks"] == 40
 
 
-def test_checkpoint_loads_alone_and_predicts(trained):
+def test_checkpoint_loads_alone_and_predicts(tiny_ensemble):
     import torch
 
     from sldstar.models.lightning_module import LandmarkDetectorModule
     from sldstar.pipelines.localize import find_ensemble_dir
 
-    ckpt = find_ensemble_dir(trained[2]) / "member_0" / "best.ckpt"
+    ckpt = find_ensemble_dir(tiny_ensemble.run_dir) / "member_0" / "best.ckpt"
     module = LandmarkDetectorModule.load_from_checkpoint(ckpt, map_location="cpu").eval()
     w, h = module.hparams.image_size
     assert module.landmarks_xyz.shape == (20, 3) and module.output_stride == 8
@@ -71,12 +72,12 @@ def test_checkpoint_loads_alone_and_predicts(trained):
     assert heat.shape == (1, 20, h // 8, w // 8)
 
 
-def test_resolve_with_other_exponent_uses_cached_predictions(trained, tmp_path, monkeypatch):
+def test_resolve_with_other_exponent_uses_cached_predictions(tiny_ensemble, tmp_path, monkeypatch):
     from sldstar.pipelines import localize
     from sldstar.pipelines.localize import evaluate_ensemble, find_ensemble_dir
 
     monkeypatch.setattr(localize, "RETIME_IMAGES", 2)
-    cfg, _, run_dir = trained
+    cfg, run_dir = tiny_ensemble.cfg, tiny_ensemble.run_dir
     ens = find_ensemble_dir(run_dir)
     # the training run's settings (its detections are cached), only the exponent changes
     assert cfg.solver.weight_exponent != 1.0
@@ -120,13 +121,13 @@ def test_mesh_labels_without_depth_files_fail_clearly(tiny_prepared, tmp_path):
         mesh_stage(scene, {"alignment": {}, "tsdf": {}}, progress=False)
 
 
-def test_localizer_api_and_figure(trained, tmp_path):
+def test_localizer_api_and_figure(tiny_ensemble, tmp_path):
     from pathlib import Path
 
     from sldstar.localization.localizer import Localizer
     from sldstar.scene.indoor6 import Indoor6Scene, read_image
 
-    cfg, _, run_dir = trained
+    cfg, run_dir = tiny_ensemble.cfg, tiny_ensemble.run_dir
     loc = Localizer.from_run(run_dir)
     scene = Indoor6Scene(cfg.paths.data_dir, cfg.scene.name)
     frame = scene.frames[int(scene.split_indices("test")[0])]
@@ -139,21 +140,21 @@ def test_localizer_api_and_figure(trained, tmp_path):
     assert Path(out).stat().st_size > 1000
 
 
-def test_peak_check_reads_a_member_checkpoint_alone(trained):
+def test_peak_check_reads_a_member_checkpoint_alone(tiny_ensemble):
     from sldstar.evaluation.peak_check import check_checkpoint
     from sldstar.pipelines.localize import find_ensemble_dir
 
-    ckpt = find_ensemble_dir(trained[2]) / "member_0" / "best.ckpt"
+    ckpt = find_ensemble_dir(tiny_ensemble.run_dir) / "member_0" / "best.ckpt"
     offsets, about = check_checkpoint(ckpt, split="train", max_images=3)
     assert about["landmarks"] == 20 and about["split"] == "train"
     assert len(offsets.distance_cells) > 0 and np.all(np.isfinite(offsets.distance_cells))
     assert set(offsets.landmark_id) <= set(range(40)) and len(np.unique(offsets.frame)) <= 3
 
 
-def test_batched_inference_gives_the_same_poses(trained, tmp_path):
+def test_batched_inference_gives_the_same_poses(tiny_ensemble, tmp_path):
     from sldstar.pipelines.localize import evaluate_ensemble, find_ensemble_dir
 
-    cfg, _, run_dir = trained
+    cfg, run_dir = tiny_ensemble.cfg, tiny_ensemble.run_dir
     ens = find_ensemble_dir(run_dir)
     # a low detection threshold so the barely trained tiny networks give the solver something to work with
     poses = {}
@@ -169,15 +170,7 @@ def test_batched_inference_gives_the_same_poses(trained, tmp_path):
     np.testing.assert_allclose(seq[:, 5:], bat[:, 5:], atol=1e-3)  # and the same poses
 
 
-def _tiny_training(tiny_overrides, models_dir, *extra, epochs=1):
-    """A training config on the tiny scene: two steps of 2 patches of 32 px per epoch, no evaluation."""
-    return compose_config("train", [*tiny_overrides, f"paths.models_dir={models_dir}", "trainer=cpu",
-                                    f"trainer.max_epochs={epochs}", "trainer.limit_train_batches=2",
-                                    "trainer.enable_progress_bar=false", "data.patch_size=32", "data.batch_size=2",
-                                    "data.num_workers=0", "data.val_max_images=1", "scene.image_downsample=1",
-                                    "evaluate=false", *extra])
-
-
+@pytest.mark.slow  # trains one member for up to 6 + 6 epochs
 def test_time_guard_is_recorded_and_a_larger_guard_resumes(tiny_prepared, tiny_overrides, tmp_path, monkeypatch):
     """trainer.max_time is not in the ensemble key: a member it stopped is marked in done.json, reused while the
     guard stays, and trained to its last epoch once the guard is lifted (same ensemble folder)."""
@@ -187,8 +180,8 @@ def test_time_guard_is_recorded_and_a_larger_guard_resumes(tiny_prepared, tiny_o
     monkeypatch.chdir(tmp_path)
 
     def train(max_time):
-        cfg = _tiny_training(tiny_overrides, tmp_path / "models", "ensemble=20x1", f"trainer.max_time={max_time}",
-                             epochs=6)
+        cfg = tiny_training(tiny_overrides, tmp_path / "models", "ensemble=20x1", f"trainer.max_time={max_time}",
+                            "trainer.max_epochs=6")
         run(cfg)
         member = ensemble_dir(cfg, tiny_prepared) / "member_0"
         return member, json.loads((member / "done.json").read_text())
@@ -215,40 +208,42 @@ def _weights(checkpoint):
     return torch.load(checkpoint, map_location="cpu", weights_only=False)["state_dict"]
 
 
-def test_a_member_does_not_depend_on_what_was_trained_before_it(tiny_prepared, tiny_overrides, tmp_path,
-                                                                 monkeypatch):
-    """Member 1 trained after member 0 in one process is the network an ``ensemble.member=1`` job trains alone:
-    each member is seeded with seed + k before its network is built (what makes equal member keys one network)."""
+def test_a_member_does_not_depend_on_what_was_trained_before_it(tiny_prepared, tiny_ensemble, tiny_overrides,
+                                                                 tmp_path, monkeypatch):
+    """Member 1 trained after member 0 in one process (the shared ensemble) is the network an ``ensemble.member=1``
+    job trains alone: each member is seeded with seed + k before its network is built (what makes equal member keys
+    one network)."""
     import torch
 
     from sldstar.pipelines.members import ensemble_dir
     from sldstar.pipelines.train import run
 
     monkeypatch.chdir(tmp_path)
-    both = _tiny_training(tiny_overrides, tmp_path / "both", "ensemble=20x2")
-    run(both)
-    alone = _tiny_training(tiny_overrides, tmp_path / "alone", "ensemble=20x2", "ensemble.member=1")
+    alone = tiny_training(tiny_overrides, tmp_path / "alone", "ensemble=20x2", "ensemble.member=1")
     run(alone)
-    after_member_0 = _weights(ensemble_dir(both, tiny_prepared) / "member_1" / "best.ckpt")
-    trained_alone = _weights(ensemble_dir(alone, tiny_prepared) / "member_1" / "best.ckpt")
+    alone_dir = ensemble_dir(alone, tiny_prepared)
+    assert alone_dir.name == tiny_ensemble.ensemble_dir.name  # the same ensemble key, in another models folder
+    assert "copied_from" not in json.loads((alone_dir / "member_1" / "done.json").read_text())  # trained here
+    after_member_0 = _weights(tiny_ensemble.ensemble_dir / "member_1" / "best.ckpt")
+    trained_alone = _weights(alone_dir / "member_1" / "best.ckpt")
     assert after_member_0.keys() == trained_alone.keys()
     for name, value in after_member_0.items():
         torch.testing.assert_close(value, trained_alone[name], msg=name)
 
 
-def test_a_finished_member_with_an_equal_key_is_copied_not_trained(tiny_prepared, tiny_overrides, tmp_path,
-                                                                   monkeypatch):
-    """The default partition's contiguous blocks: 20x3 shares members 0 and 1 with 20x2 and trains only member 2;
-    20x1 is 20x2's member 0. A random partition's parts are other landmarks: nothing is copied."""
+def test_a_finished_member_with_an_equal_key_is_copied_not_trained(tiny_prepared, tiny_ensemble, tiny_overrides,
+                                                                   tmp_path, monkeypatch):
+    """The default partition's contiguous blocks: 20x3 shares members 0 and 1 with 20x2 (the shared ensemble, copied
+    into this test's models folder as a finished job leaves it) and trains only member 2; 20x1 is 20x2's member 0."""
     from sldstar.pipelines.members import ensemble_dir, member_key
     from sldstar.pipelines.train import run
 
     monkeypatch.chdir(tmp_path)
     models = tmp_path / "models"
-    two = _tiny_training(tiny_overrides, models, "ensemble=20x2")
-    run(two)
-    source = ensemble_dir(two, tiny_prepared)
-    three = _tiny_training(tiny_overrides, models, "ensemble=20x3")
+    two = tiny_training(tiny_overrides, models, "ensemble=20x2")
+    source = tiny_ensemble.copy_to(models)
+    assert source == ensemble_dir(two, tiny_prepared)
+    three = tiny_training(tiny_overrides, models, "ensemble=20x3")
     run(three)
     target = ensemble_dir(three, tiny_prepared)
     for k in (0, 1):
@@ -259,21 +254,32 @@ def test_a_finished_member_with_an_equal_key_is_copied_not_trained(tiny_prepared
         assert not (copy / "last.ckpt").exists()  # nothing was trained there
     trained = json.loads((target / "member_2" / "done.json").read_text())
     assert "copied_from" not in trained and (target / "member_2" / "last.ckpt").exists()
-    one = _tiny_training(tiny_overrides, models, "ensemble=20x1")
+    one = tiny_training(tiny_overrides, models, "ensemble=20x1")
     run(one)
     assert json.loads((ensemble_dir(one, tiny_prepared) / "member_0" / "done.json").read_text())["copied_from"] in (
         str(source / "member_0"), str(target / "member_0"))
-
-    shuffled = _tiny_training(tiny_overrides, models, "ensemble=20x2", "partition=random")
-    run(shuffled)
-    for k in (0, 1):
-        assert "copied_from" not in json.loads((ensemble_dir(shuffled, tiny_prepared) / f"member_{k}" /
-                                                "done.json").read_text())
     # the key is what decides: same landmarks and seed, other ensemble size and partition -> equal keys
     ids = np.arange(20)
     assert member_key(two, tiny_prepared, ids, 0) == member_key(three, tiny_prepared, ids, 0)
     assert member_key(two, tiny_prepared, ids, 0) != member_key(two, tiny_prepared, ids, 1)
     assert member_key(two, tiny_prepared, ids, 0) != member_key(two, tiny_prepared, ids[::-1], 0)
+
+
+@pytest.mark.slow  # trains two members
+def test_a_random_partition_copies_nothing(tiny_prepared, tiny_ensemble, tiny_overrides, tmp_path, monkeypatch):
+    """A random partition's parts are other landmarks than the default blocks of the finished 20x2 beside it: both
+    members are trained, none is copied."""
+    from sldstar.pipelines.members import ensemble_dir
+    from sldstar.pipelines.train import run
+
+    monkeypatch.chdir(tmp_path)
+    models = tmp_path / "models"
+    tiny_ensemble.copy_to(models)
+    shuffled = tiny_training(tiny_overrides, models, "ensemble=20x2", "partition=random")
+    run(shuffled)
+    for k in (0, 1):
+        done = json.loads((ensemble_dir(shuffled, tiny_prepared) / f"member_{k}" / "done.json").read_text())
+        assert "copied_from" not in done
 
 
 class _LockHolder:
@@ -304,6 +310,7 @@ def _member_0_lock(cfg, prepared, models):
     return member_lock(models / cfg.scene.name, config_hash(member_key(cfg, prepared, first, 0)))
 
 
+@pytest.mark.slow  # trains two members while other processes hold and release locks
 def test_a_member_another_job_is_training_is_waited_for_then_copied(tiny_prepared, tiny_overrides, tmp_path,
                                                                     monkeypatch, caplog):
     """Jobs running at once that need one network train it once. While another process holds member 0's lock,
@@ -317,7 +324,7 @@ def test_a_member_another_job_is_training_is_waited_for_then_copied(tiny_prepare
     from sldstar.pipelines.train import run
 
     monkeypatch.chdir(tmp_path)
-    two = _tiny_training(tiny_overrides, tmp_path / "first", "ensemble=20x2")
+    two = tiny_training(tiny_overrides, tmp_path / "first", "ensemble=20x2")
     target = ensemble_dir(two, tiny_prepared)
     holder = _LockHolder(_member_0_lock(two, tiny_prepared, tmp_path / "first"))
 
@@ -336,7 +343,7 @@ def test_a_member_another_job_is_training_is_waited_for_then_copied(tiny_prepare
     assert not any("copied_from" in json.loads(d.read_text()) for d in done.values())  # no twin existed: trained
 
     # a 20x1 job in another models folder waits on member 0; meanwhile "the other job" finishes that network
-    one = _tiny_training(tiny_overrides, tmp_path / "second", "ensemble=20x1")
+    one = tiny_training(tiny_overrides, tmp_path / "second", "ensemble=20x1")
     holder = _LockHolder(_member_0_lock(one, tiny_prepared, tmp_path / "second"))
     waiting = threading.Event()
 
@@ -376,6 +383,7 @@ def test_guard_comparison():
         guard_raised("32:00", "00:01:00:00")
 
 
+@pytest.mark.slow  # trains and evaluates an SLD (ResNet-18 at 1/4, upsampling) end to end
 def test_sld_baseline_trains_and_localizes(tiny_overrides, tiny_prepared, tmp_path, monkeypatch):
     """The SLD baseline returns heatmaps at 1/2 (its 1/4 maps upsampled): the training targets must match."""
     from sldstar.pipelines.train import run

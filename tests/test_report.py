@@ -1,14 +1,20 @@
-"""report.py on a small real sweep (two tiny jobs) and on a sweep with a failed job."""
+"""report.py on a sweep over the shared tiny ensemble (laid out as Hydra writes one, and a real ``train.py -m``
+sweep: slow) and on a sweep with a failed job (slow)."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+import yaml
+from conftest import TINY_TRAINING
+from omegaconf import OmegaConf
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["scene=synthetic_tiny", "logger=csv", "trainer=debug", "data.patch_size=32", "data.batch_size=2",
-        "data.num_workers=0", "data.val_max_images=2", "scene.image_downsample=1", "prepare.pictures=false"]
+# the shared tiny ensemble's settings: a 20x2 (or 20x1) job reuses (or copies) its members instead of training
+TINY = ["scene=synthetic_tiny", "logger=csv", "prepare.pictures=false", *TINY_TRAINING]
+EXPONENTS = ("0", "2")
 
 
 def _sweep(tmp_path, data_dir, name, params):
@@ -21,35 +27,68 @@ def _sweep(tmp_path, data_dir, name, params):
 
 
 @pytest.fixture(scope="module")
-def weight_sweep(tiny_prepared, data_dir, tmp_path_factory):
+def solver_sweep(tiny_ensemble, tmp_path_factory):
+    """``solver.weight_exponent=0,2`` over the shared ensemble, laid out as Hydra's multirun writes it
+    (``multirun.yaml``; ``<n>_<overrides>/.hydra/{overrides,config}.yaml``; each job's ``metrics.json``), each job
+    evaluated here in this process. test_report_on_a_real_sweep makes the same sweep with ``train.py -m``."""
+    from sldstar.pipelines.localize import evaluate_ensemble
+
+    sweep = tmp_path_factory.mktemp("solver_sweep")
+    (sweep / "multirun.yaml").write_text(yaml.safe_dump(
+        {"hydra": {"overrides": {"task": [f"solver.weight_exponent={','.join(EXPONENTS)}"]}}}))
+    for n, exponent in enumerate(EXPONENTS):
+        job = sweep / f"{n}_solver.weight_exponent={exponent}"
+        (job / ".hydra").mkdir(parents=True)
+        (job / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump([f"solver.weight_exponent={exponent}"]))
+        cfg = tiny_ensemble.cfg.copy()
+        cfg.solver.weight_exponent = float(exponent)
+        (job / ".hydra" / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
+        evaluate_ensemble(tiny_ensemble.ensemble_dir, solver_cfg=cfg.solver, out_dir=job, progress=False)
+    return sweep
+
+
+@pytest.fixture(scope="module")
+def weight_sweep(tiny_ensemble, data_dir, tmp_path_factory):
+    """The same solver sweep made by ``train.py -m`` (the shared ensemble's members are reused, not trained)."""
     sweep_dir, proc = _sweep(tmp_path_factory.mktemp("sweeps"), data_dir, "weights",
-                             ["ensemble=20x2", "solver.weight_exponent=0,2"])
+                             ["ensemble=20x2", f"solver.weight_exponent={','.join(EXPONENTS)}"])
     assert proc.returncode == 0, proc.stderr[-3000:]
     return sweep_dir
 
 
-def test_report_tables_and_plots(weight_sweep, tmp_path):
+def _check_report(sweep, tiny_ensemble, out):
+    """The report of a two-job weight-exponent sweep over the shared ensemble: tables and plots."""
     from sldstar.pipelines.report import report
 
-    result = report([weight_sweep], tmp_path / "report")
+    result = report([sweep], out)
     assert [j.status for j in result["jobs"]] == ["ok", "ok"]
-    md = (tmp_path / "report" / "jobs.md").read_text()
+    md = (out / "jobs.md").read_text()
     assert "solver.weight_exponent=0" in md and "solver.weight_exponent=2" in md
-    csv_lines = (tmp_path / "report" / "jobs.csv").read_text().splitlines()
+    csv_lines = (out / "jobs.csv").read_text().splitlines()
     assert csv_lines[0].startswith("job,status,recall_5cm_5deg") and len(csv_lines) == 3
     # the worst member's training-image coverage, read from each job's ensemble.json
     assert "train_image_coverage_min" in csv_lines[0]
     assert all(0.0 < j.metrics["train_image_coverage_min"] <= 1.0 for j in result["jobs"])
-    assert (tmp_path / "report" / "accuracy_vs_speed.png").stat().st_size > 1000
-    assert (tmp_path / "report" / "label_quality.png").exists()
-    # the second job re-solved from the first job's cached detections
-    import json
-
+    assert {j.metrics["ensemble_dir"] for j in result["jobs"]} == {str(tiny_ensemble.ensemble_dir)}
+    assert (out / "accuracy_vs_speed.png").stat().st_size > 1000
+    assert (out / "label_quality.png").exists()
+    # the second job re-solved from cached detections
     metrics = [json.loads((j.folder / "metrics.json").read_text()) for j in result["jobs"]]
     assert metrics[1]["predictions_cached"] is True
+    assert [m["solver"]["weight_exponent"] for m in metrics] == [float(e) for e in EXPONENTS]
 
 
-def test_report_lists_failed_job(tiny_prepared, data_dir, tmp_path):
+def test_report_tables_and_plots(solver_sweep, tiny_ensemble, tmp_path):
+    _check_report(solver_sweep, tiny_ensemble, tmp_path / "report")
+
+
+@pytest.mark.slow  # a train.py -m subprocess
+def test_report_on_a_real_sweep(weight_sweep, tiny_ensemble, tmp_path):
+    _check_report(weight_sweep, tiny_ensemble, tmp_path / "report")
+
+
+@pytest.mark.slow  # two more subprocesses (a sweep and report.py's command line)
+def test_report_lists_failed_job(tiny_ensemble, data_dir, tmp_path):
     from sldstar.pipelines.report import main
 
     # 400 landmarks in one network do not exist in the 80-landmark tiny scene: that job fails.

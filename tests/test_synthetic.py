@@ -367,6 +367,7 @@ def test_cli_reports_statistics_and_cache_hit(tiny, capsys):
 # ----------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # generates a scene with real SIFT matching and triangulation
 def test_real_sfm_points_lie_on_the_mesh_and_poses_match(tmp_path):
     cfg = tiny_config(sfm="colmap", num_train_sessions=2, num_val_sessions=0, images_per_train_session=6,
                       images_per_eval_session=2, width=320, height=180, texels_per_metre=120,
