@@ -1,7 +1,9 @@
 """report.py on a sweep over the shared tiny ensemble (laid out as Hydra writes one, and a real ``train.py -m``
 sweep: slow) and on a sweep with a failed job (slow)."""
 
+import base64
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -57,7 +59,7 @@ def weight_sweep(tiny_ensemble, data_dir, tmp_path_factory):
 
 
 def _check_report(sweep, tiny_ensemble, out):
-    """The report of a two-job weight-exponent sweep over the shared ensemble: tables and plots."""
+    """The report of a two-job weight-exponent sweep over the shared ensemble: tables, plots and report.html."""
     from sldstar.pipelines.report import report
 
     result = report([sweep], out)
@@ -72,6 +74,11 @@ def _check_report(sweep, tiny_ensemble, out):
     assert {j.metrics["ensemble_dir"] for j in result["jobs"]} == {str(tiny_ensemble.ensemble_dir)}
     assert (out / "accuracy_vs_speed.png").stat().st_size > 1000
     assert (out / "label_quality.png").exists()
+    # report.html: the same tables and every plot on one page, the plots embedded (test_dashboards opens it)
+    page = (out / "report.html").read_text()
+    assert "solver.weight_exponent=0" in page and "solver.weight_exponent=2" in page and "5cm/5° (%)" in page
+    embedded = [base64.b64decode(e) for e in re.findall(r'src="data:image/png;base64,([^"]+)"', page)]
+    assert embedded == [p.read_bytes() for p in result["plots"]] and len(embedded) >= 2
     # the second job re-solved from cached detections
     metrics = [json.loads((j.folder / "metrics.json").read_text()) for j in result["jobs"]]
     assert metrics[1]["predictions_cached"] is True

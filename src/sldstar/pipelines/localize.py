@@ -44,7 +44,7 @@ from sldstar.io_utils import array_hash, atomic_path, atomic_write_text, config_
 from sldstar.localization.settings import DETECTION_KEYS, TOP_KEYS, EvaluationSettings, resolve_settings
 from sldstar.pipelines.artifacts import DIGESTS_FILE, FileDigests, plain_config
 from sldstar.pipelines.members import checkpoint_digest
-from sldstar.pipelines.tracking import hydra_run_dir, make_logger
+from sldstar.pipelines.tracking import finish_logger, hydra_run_dir, log_job_overrides, make_logger
 from sldstar.pipelines.validate import validate_config
 
 log = logging.getLogger(__name__)
@@ -348,7 +348,9 @@ def run(cfg: DictConfig) -> float:
     run_dir = Path(hydra_run_dir())
     logger = make_logger(cfg, run_dir, group=ensemble_dir.name, name=f"{ensemble_dir.name}-localize",
                          job_type="localize")
+    log_job_overrides(logger)
     metrics = evaluate_ensemble(cfg.run_dir, settings, out_dir=run_dir, device=cfg.device, logger=logger or None)
     if logger:
         logger.finalize("success")
+        finish_logger(logger)
     return metrics["recall_5cm_5deg"]

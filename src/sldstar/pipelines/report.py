@@ -12,13 +12,17 @@ Outputs (in ``--out``, default ``<first sweep>/report``):
 - ``recall_by_scene.md`` / ``.csv``: recall at 5 cm/5 deg per scene and the average (the paper's table shape), when
   the sweeps cover several scenes (or one: then it is one column plus the average);
 - ``accuracy_vs_speed.png`` (paper Fig. 5), ``recall_vs_landmarks.png`` (capacity sweeps),
-  ``label_quality.png`` (precision / recall per visibility source, from the scenes' label-quality reports).
+  ``label_quality.png`` (precision / recall per visibility source, from the scenes' label-quality reports);
+- ``report.html``: all of the above on one self-contained page (the tables, the plots embedded as base64 PNG, the
+  jobs without metrics), to open in any browser or send as one file.
 """
 
 from __future__ import annotations
 
 import argparse
+import base64
 import csv
+import html
 import io
 import itertools
 import json
@@ -142,19 +146,33 @@ def _fmt(v, scale) -> str:
     return f"{v * scale:.1f}" if scale == 100.0 else f"{v:.3g}"
 
 
-def jobs_table(jobs: list[Job]) -> tuple[str, str]:
-    """Markdown and CSV of every job (failed and missing ones included, with their status)."""
+def jobs_rows(jobs: list[Job]) -> tuple[list[str], list[list[str]], list[str]]:
+    """The jobs table as (header, rows of formatted cells, footnotes), for the markdown and the HTML page."""
     head = ["job", "status", *[c[1] for c in COLUMNS]]
     rows = [[j.label, j.status, *[_cell(j, k, s) for k, _, s in COLUMNS]] for j in jobs]
-    md = "| " + " | ".join(head) + " |\n|" + "---|" * len(head) + "\n"
-    md += "".join("| " + " | ".join(r) + " |\n" for r in rows)
+    notes = []
     if any(_stopped_by_guard(j) for j in jobs):
-        md += ("\n† trainer.max_time stopped at least one of this ensemble's networks before its last epoch "
-               "(`members_stopped_by_max_time` in jobs.csv); rerun with a larger trainer.max_time to finish them.\n")
+        notes.append("† trainer.max_time stopped at least one of this ensemble's networks before its last epoch "
+                     "(`members_stopped_by_max_time` in jobs.csv); rerun with a larger trainer.max_time to finish "
+                     "them.")
     if any(_memory_from_earlier_work(j) for j in jobs):
-        md += ("\n\\* the process's peak memory was reached before this evaluation (by training, or by an earlier "
-               "job of the same sweep process), so it is not this job's inference figure; "
-               "`python src/localize.py run_dir=<ensemble folder>` measures that alone.\n")
+        notes.append("* the process's peak memory was reached before this evaluation (by training, or by an earlier "
+                     "job of the same sweep process), so it is not this job's inference figure; "
+                     "`python src/localize.py run_dir=<ensemble folder>` measures that alone.")
+    return head, rows, notes
+
+
+def _markdown_table(head: list[str], rows: list[list[str]]) -> str:
+    md = "| " + " | ".join(head) + " |\n|" + "---|" * len(head) + "\n"
+    return md + "".join("| " + " | ".join(r) + " |\n" for r in rows)
+
+
+def jobs_table(jobs: list[Job]) -> tuple[str, str]:
+    """Markdown and CSV of every job (failed and missing ones included, with their status)."""
+    head, rows, notes = jobs_rows(jobs)
+    md = _markdown_table(head, rows)
+    for note in notes:  # a leading * would start a markdown list
+        md += "\n" + ("\\" + note if note.startswith("*") else note) + "\n"
     buf = io.StringIO()
     w = csv.writer(buf)
     extra = ["peak_memory_from_earlier_work", "members_stopped_by_max_time"]
@@ -183,8 +201,9 @@ def _memory_from_earlier_work(job: Job) -> bool:
     return bool((job.metrics or {}).get("peak_memory_from_earlier_work"))
 
 
-def recall_by_scene(jobs: list[Job]) -> tuple[str, str]:
-    """Recall at 5 cm/5 deg (%) per scene and the average over scenes, rows = the swept values minus the scene."""
+def _scene_table(jobs: list[Job]) -> tuple[list[str], list[tuple[str, list[float]]]]:
+    """Header and (setting, [recall per scene..., average]) rows of the recall-by-scene table, recalls as fractions
+    (NaN where a job has no metrics; the average only where every scene has one)."""
     table: dict[str, dict[str, float]] = {}
     scenes: list[str] = []
     for j in jobs:
@@ -193,18 +212,29 @@ def recall_by_scene(jobs: list[Job]) -> tuple[str, str]:
             scenes.append(scene)
         row = ",".join(o for o in j.overrides if not o.startswith("scene")) or "(base)"
         table.setdefault(row, {})[scene] = (j.metrics or {}).get("recall_5cm_5deg", np.nan)
-    head = ["setting", *scenes, "avg."]
-    md = "| " + " | ".join(head) + " |\n|" + "---|" * len(head) + "\n"
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(head)
+    rows = []
     for row, vals in table.items():
         v = [vals.get(s, np.nan) for s in scenes]
         avg = float(np.mean(v)) if np.all(np.isfinite(v)) else np.nan
-        cells = [_fmt(x, 100.0) for x in (*v, avg)]
-        md += "| " + " | ".join([row, *cells]) + " |\n"
-        w.writerow([row, *[f"{100 * x:.2f}" if np.isfinite(x) else "" for x in (*v, avg)]])
-    return md, buf.getvalue()
+        rows.append((row, [*v, avg]))
+    return ["setting", *scenes, "avg."], rows
+
+
+def scene_rows(jobs: list[Job]) -> tuple[list[str], list[list[str]]]:
+    """The recall-by-scene table with formatted cells (%), for the markdown and the HTML page."""
+    head, rows = _scene_table(jobs)
+    return head, [[row, *[_fmt(x, 100.0) for x in values]] for row, values in rows]
+
+
+def recall_by_scene(jobs: list[Job]) -> tuple[str, str]:
+    """Recall at 5 cm/5 deg (%) per scene and the average over scenes, rows = the swept values minus the scene."""
+    head, rows = _scene_table(jobs)
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(head)
+    for row, values in rows:
+        w.writerow([row, *[f"{100 * x:.2f}" if np.isfinite(x) else "" for x in values]])
+    return _markdown_table(*scene_rows(jobs)), buf.getvalue()
 
 
 def _plt():
@@ -292,6 +322,39 @@ def plot_label_quality(jobs: list[Job], out: Path) -> Path | None:
     return out
 
 
+def html_page(sweeps: list[Path], jobs: list[Job], plots: list[Path]) -> str:
+    """``report.html``: the jobs table (with its footnotes), the recall-by-scene table, every plot embedded as a
+    base64 PNG and the jobs without metrics; no file or network reference, so the page is the whole report."""
+    title = "sldstar report: " + ", ".join(Path(s).name for s in sweeps)
+
+    def table(head, rows):
+        cells = "".join(f"<th>{html.escape(h)}</th>" for h in head)
+        body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>\n" for r in rows)
+        return f"<table>\n<thead><tr>{cells}</tr></thead>\n<tbody>\n{body}</tbody>\n</table>\n"
+
+    head, rows, notes = jobs_rows(jobs)
+    parts = [f"<h1>{html.escape(title)}</h1>",
+             "<p>Sweeps: " + ", ".join(f"<code>{html.escape(str(s))}</code>" for s in sweeps) + "</p>",
+             "<h2>Jobs</h2>", table(head, rows), *(f"<p class=note>{html.escape(n)}</p>" for n in notes),
+             "<h2>Recall at 5 cm / 5&deg; by scene (%)</h2>", table(*scene_rows(jobs))]
+    bad = [j for j in jobs if j.status != "ok"]
+    if bad:
+        parts.append(f"<h2>Jobs without metrics ({len(bad)} of {len(jobs)})</h2><ul>")
+        parts += [f"<li>{html.escape(j.label)}: {html.escape(j.status)} "
+                  f"(<code>{html.escape(str(j.folder or j.sweep))}</code>)</li>" for j in bad]
+        parts.append("</ul>")
+    for plot in plots:
+        data = base64.b64encode(plot.read_bytes()).decode("ascii")
+        parts += [f"<h2>{html.escape(plot.stem.replace('_', ' '))}</h2>",
+                  f'<img alt="{html.escape(plot.stem)}" src="data:image/png;base64,{data}">']
+    style = ("body{font-family:sans-serif;margin:2em}table{border-collapse:collapse;font-size:90%}"
+             "th,td{border:1px solid #bbb;padding:3px 6px;text-align:right}td:first-child,th:first-child"
+             "{text-align:left}th{background:#eee}img{max-width:100%}.note{font-size:90%;color:#444}")
+    return ("<!DOCTYPE html>\n<html lang=en><head><meta charset=utf-8>"
+            f"<title>{html.escape(title)}</title><style>{style}</style></head>\n<body>\n"
+            + "\n".join(parts) + "\n</body></html>\n")
+
+
 def report(sweeps: list[Path], out_dir: Path | None = None, use_wandb: bool = False) -> dict:
     jobs = collect(sweeps)
     out_dir = Path(out_dir or Path(sweeps[0]) / "report")
@@ -305,6 +368,7 @@ def report(sweeps: list[Path], out_dir: Path | None = None, use_wandb: bool = Fa
     plots = [p for p in (plot_accuracy_vs_speed(jobs, out_dir / "accuracy_vs_speed.png"),
                          plot_recall_vs_landmarks(jobs, out_dir / "recall_vs_landmarks.png"),
                          plot_label_quality(jobs, out_dir / "label_quality.png")) if p is not None]
+    atomic_write_text(out_dir / "report.html", html_page(sweeps, jobs, plots))
     bad = [j for j in jobs if j.status != "ok"]
     print(md)
     print(scene_md)

@@ -37,7 +37,7 @@ from sldstar.pipelines.members import (
     write_manifest,
 )
 from sldstar.pipelines.prepare import PreparedScene, prepare_from_config
-from sldstar.pipelines.tracking import finish_logger, hydra_run_dir, make_logger
+from sldstar.pipelines.tracking import finish_logger, hydra_run_dir, log_job_overrides, make_logger
 from sldstar.pipelines.validate import validate_config
 
 log = logging.getLogger(__name__)
@@ -179,6 +179,7 @@ def run(cfg: DictConfig):
         return None
     # The ensemble-level run: grouped with its members, holds the test metrics.
     logger = make_logger(cfg, run_dir, group=out_dir.name, name=f"{out_dir.name}-ensemble", job_type="ensemble")
+    log_job_overrides(logger)
     metrics = evaluate_ensemble(out_dir, settings, out_dir=run_dir, logger=logger or None)
     if logger:
         logger.finalize("success")
