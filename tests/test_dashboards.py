@@ -6,6 +6,7 @@ run names and the metrics must be in what the page shows. The screenshots are ke
 from __future__ import annotations
 
 import base64
+import contextlib
 import html
 import json
 import os
@@ -75,35 +76,34 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-class _Server:
-    """A dashboard server started in its own process group and ended with it; ``url`` answers 200 once it is up."""
-
-    def __init__(self, cmd: list[str], url: str, log: Path, timeout: float = 180.0):
-        self.log = log
-        self.proc = subprocess.Popen(cmd, stdout=log.open("w"), stderr=subprocess.STDOUT, start_new_session=True)
+@contextlib.contextmanager
+def _serving(cmd: list[str], url: str, log: Path, timeout: float = 180.0):
+    """Run a dashboard server in its own process group until the block ends (then end the group); enter once ``url``
+    answers 200."""
+    proc = subprocess.Popen(cmd, stdout=log.open("w"), stderr=subprocess.STDOUT, start_new_session=True)
+    try:
         deadline = time.monotonic() + timeout
         while True:
-            if self.proc.poll() is not None:
-                raise AssertionError(f"{cmd[:2]} exited with {self.proc.returncode}: {log.read_text()[-2000:]}")
+            if proc.poll() is not None:
+                raise AssertionError(f"{cmd[:4]} exited with {proc.returncode}: {log.read_text()[-2000:]}")
             try:
                 with urllib.request.urlopen(url, timeout=5) as r:
                     if r.status == 200:
-                        return
+                        break
             except (urllib.error.URLError, ConnectionError, TimeoutError):
                 pass
             if time.monotonic() > deadline:
-                self.close()
                 raise AssertionError(f"{url} did not answer within {timeout} s: {log.read_text()[-2000:]}")
             time.sleep(0.5)
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGTERM)
+        yield
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
             try:
-                self.proc.wait(timeout=20)
+                proc.wait(timeout=20)
             except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(timeout=20)
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(timeout=20)
 
 
 def _page_text(url: str, workdir: Path, screenshot: Path) -> str:
@@ -160,17 +160,18 @@ def test_tensorboard_shows_every_run_of_a_sweep_with_its_metrics(tiny_prepared, 
         assert list((logdir / experiment / run).glob("events.out.tfevents.*")), run
 
     port = _free_port()
-    server = _Server([sys.executable, "-m", "tensorboard.main", "--logdir", str(logdir), "--host", "127.0.0.1",
-                      "--port", str(port), "--reload_interval", "1"], f"http://127.0.0.1:{port}/",
-                     tmp_path / "tensorboard.log")
-    try:
-        text = _page_text(f"http://127.0.0.1:{port}/#timeseries", tmp_path, tmp_path / "tensorboard.png")
-    finally:
-        server.close()
-    for run in runs:
-        assert f"{experiment}/{run}" in text, run
-    # the evaluation's recall and the members' validation metric are cards of the page
-    assert "recall_5cm_5deg" in text and "median_angular_error_deg" in text
+    with _serving([sys.executable, "-m", "tensorboard.main", "--logdir", str(logdir), "--host", "127.0.0.1",
+                   "--port", str(port), "--reload_interval", "1"], f"http://127.0.0.1:{port}/",
+                  tmp_path / "tensorboard.log"):
+        # what a person sees after typing a metric into the "Filter tags" box (TensorBoard keeps it in the URL)
+        url = f"http://127.0.0.1:{port}/?tagFilter="
+        recall = _page_text(url + "recall_5cm_5deg", tmp_path, tmp_path / "tensorboard_recall.png")
+        validation = _page_text(url + "median_angular_error_deg", tmp_path, tmp_path / "tensorboard_val.png")
+    for run in runs:  # the run list holds every run of the sweep, under the sweep's folder
+        assert f"{experiment}/{run}" in recall, run
+    # the evaluations' recall and the member's validation metric are charts of the page
+    assert "test/recall_5cm_5deg" in recall.replace(" /", "/")
+    assert "val/median_angular_error_deg" in validation.replace(" /", "/")
 
 
 @pytest.mark.slow
@@ -192,20 +193,17 @@ def test_mlflow_ui_shows_every_run_of_a_sweep_with_its_metrics(tiny_prepared, da
         assert record.info.status == "FINISHED" and record.data.tags["job"] == job
         if run.endswith("-ensemble"):  # the evaluation: the job's test metrics and its swept value
             assert record.data.metrics["test/recall_5cm_5deg"] == pytest.approx(jobs[job]["recall_5cm_5deg"])
-            assert record.data.params["job/solver.weight_exponent"] == job.split("=")[-1]
+            assert float(record.data.params["job/solver.weight_exponent"]) == jobs[job]["solver"]["weight_exponent"]
         else:
             assert "val/median_angular_error_deg" in record.data.metrics
     evaluation = logged[sorted(r for r in runs if r.endswith("-ensemble"))[-1]]
 
     port = _free_port()
-    server = _Server([sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri, "--host", "127.0.0.1",
-                      "--port", str(port), "--workers", "1"], f"http://127.0.0.1:{port}/", tmp_path / "mlflow.log")
-    try:
+    with _serving([sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri, "--host", "127.0.0.1",
+                   "--port", str(port), "--workers", "1"], f"http://127.0.0.1:{port}/", tmp_path / "mlflow.log"):
         base = f"http://127.0.0.1:{port}/#/experiments/{experiment.experiment_id}"
         listing = _page_text(f"{base}/runs", tmp_path, tmp_path / "mlflow_runs.png")
         page = _page_text(f"{base}/runs/{evaluation.info.run_id}", tmp_path, tmp_path / "mlflow_run.png")
-    finally:
-        server.close()
     assert experiment.name in listing
     for run in runs:
         assert run in listing, run
