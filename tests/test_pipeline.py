@@ -432,29 +432,33 @@ def test_a_source_has_the_same_labels_whichever_job_computes_it(tiny_prepared, t
     assert mesh_job.visibility_paths["sfm_depth"] == sfm_depth_job.visibility_paths["sfm_depth"]
 
 
-def test_validation_detection_settings_are_in_the_key_so_another_window_trains_anew(tiny_prepared, tiny_overrides,
-                                                                                     tmp_path, monkeypatch):
+def test_validation_detection_settings_are_in_the_key_so_another_window_trains_anew(tiny_prepared, tiny_ensemble,
+                                                                                     tiny_overrides, tmp_path,
+                                                                                     monkeypatch):
     """best.ckpt is the epoch validation liked with solver.window / detection_threshold / detection_method: a run
-    with another window must not reuse (nor copy) members chosen with the old one."""
+    with another window must not reuse (nor copy) members chosen with the old one (the shared ensemble's members,
+    chosen with the solver group's window, are finished twins in this models folder)."""
     from sldstar.pipelines.members import ensemble_dir, member_key
     from sldstar.pipelines.train import run
 
     monkeypatch.chdir(tmp_path)
     models = tmp_path / "models"
-    five = _tiny_training(tiny_overrides, models, "ensemble=20x1", "solver.window=5")
-    run(five)
-    seven = _tiny_training(tiny_overrides, models, "ensemble=20x1", "solver.window=7")
+    tiny_ensemble.copy_to(models)
+    window = int(tiny_ensemble.cfg.solver.window)
+    assert window != 7
+    shared_window = tiny_training(tiny_overrides, models, "ensemble=20x1")
+    seven = tiny_training(tiny_overrides, models, "ensemble=20x1", "solver.window=7")
     run(seven)
-    assert ensemble_dir(five, tiny_prepared) != ensemble_dir(seven, tiny_prepared)
+    assert ensemble_dir(shared_window, tiny_prepared) != ensemble_dir(seven, tiny_prepared)
     ids = np.arange(20)
-    assert member_key(five, tiny_prepared, ids, 0) != member_key(seven, tiny_prepared, ids, 0)
+    assert member_key(shared_window, tiny_prepared, ids, 0) == member_key(tiny_ensemble.cfg, tiny_prepared, ids, 0)
+    assert member_key(shared_window, tiny_prepared, ids, 0) != member_key(seven, tiny_prepared, ids, 0)
     done = json.loads((ensemble_dir(seven, tiny_prepared) / "member_0" / "done.json").read_text())
-    assert "copied_from" not in done  # trained, not copied from the window-5 twin
+    assert "copied_from" not in done  # trained, not copied from the shared ensemble's member 0
     import torch
 
     hparams = torch.load(done["best"], map_location="cpu", weights_only=False)["hyper_parameters"]
     assert hparams["detection"]["window"] == 7
     # a solver-only setting (RANSAC threshold) is not in the key: the same network serves every solver sweep
-    other_solver = _tiny_training(tiny_overrides, models, "ensemble=20x1", "solver.window=5",
-                                  "solver.ransac_threshold_px=12")
-    assert ensemble_dir(other_solver, tiny_prepared) == ensemble_dir(five, tiny_prepared)
+    other_solver = tiny_training(tiny_overrides, models, "ensemble=20x1", "solver.ransac_threshold_px=12")
+    assert ensemble_dir(other_solver, tiny_prepared) == ensemble_dir(shared_window, tiny_prepared)
