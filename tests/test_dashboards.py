@@ -133,26 +133,23 @@ def _sweep(tmp_path: Path, data_dir: Path, logger: list[str]) -> Path:
     return sweep
 
 
-def _jobs(sweep: Path) -> dict[str, dict]:
-    """{job folder name: its metrics.json} of a sweep."""
-    return {m.parent.name: json.loads(m.read_text()) for m in sorted(sweep.glob("*/metrics.json"))}
-
-
-def _expected_runs(sweep: Path, jobs: dict[str, dict]) -> dict[str, str]:
-    """{run name: job folder} the sweep must have logged: member 0 (trained by the first job) and each evaluation."""
+def _logged_sweep(tmp_path: Path, data_dir: Path, logger: str, save_dir: Path):
+    """The sweep of ``_sweep`` logged by ``logger=<logger>`` into ``save_dir``. Returns the sweep folder, {job folder
+    name: its metrics.json} and {run name: job folder} of the runs it must have logged: member 0 (trained by the
+    first job) and each job's evaluation."""
+    sweep = _sweep(tmp_path, data_dir, [f"logger={logger}", f"logger.save_dir={save_dir}"])
+    jobs = {m.parent.name: json.loads(m.read_text()) for m in sorted(sweep.glob("*/metrics.json"))}
     ensemble = {Path(m["ensemble_dir"]).name for m in jobs.values()}
     assert len(ensemble) == 1 and len(jobs) == 2, jobs.keys()
     name = ensemble.pop()
     first = sorted(jobs)[0]
-    return {f"{first}/{name}-m0": first, **{f"{job}/{name}-ensemble": job for job in jobs}}
+    return sweep, jobs, {f"{first}/{name}-m0": first, **{f"{job}/{name}-ensemble": job for job in jobs}}
 
 
 @pytest.mark.slow
 def test_tensorboard_shows_every_run_of_a_sweep_with_its_metrics(tiny_prepared, data_dir, tmp_path):
     logdir = tmp_path / "tensorboard"
-    sweep = _sweep(tmp_path, data_dir, ["logger=tensorboard", f"logger.save_dir={logdir}"])
-    jobs = _jobs(sweep)
-    runs = _expected_runs(sweep, jobs)
+    sweep, _, runs = _logged_sweep(tmp_path, data_dir, "tensorboard", logdir)
     experiment = f"train-{sweep.name}"
     # one folder for the sweep, a sub-folder per run: tensorboard lists them as <experiment>/<run>
     assert [p.name for p in logdir.iterdir()] == [experiment]
@@ -179,9 +176,7 @@ def test_mlflow_ui_shows_every_run_of_a_sweep_with_its_metrics(tiny_prepared, da
     from mlflow.tracking import MlflowClient
 
     store = tmp_path / "mlflow"
-    sweep = _sweep(tmp_path, data_dir, ["logger=mlflow", f"logger.save_dir={store}"])
-    jobs = _jobs(sweep)
-    runs = _expected_runs(sweep, jobs)
+    sweep, jobs, runs = _logged_sweep(tmp_path, data_dir, "mlflow", store)
     uri = f"sqlite:///{store / 'mlflow.db'}"
     client = MlflowClient(uri)
     experiment = client.get_experiment_by_name(f"train-{sweep.name}")
