@@ -60,8 +60,8 @@ def test_preset_jobs(name):
 
 
 def assert_public_sld_recipe(job):
-    """The public SLD as branch main codes it (spec section 11): 8 + 8 patches of 24 * ds px, sigma 20 / ds, raw
-    peak > 0.1, the square window of 1 + 64 // ds cells, weights v, 10 P3P RANSAC iterations."""
+    """The public SLD as branch main codes it (docs/official_code.md §6, §8, §9): 8 + 8 patches of 24 * ds px,
+    sigma 20 / ds, raw peak > 0.1, the square window of 1 + 64 // ds cells, weights v, 10 P3P RANSAC iterations."""
     ds = job.model.output_stride
     assert (job.data.positives, job.data.randoms, job.data.sigma) == (8, 8, None)  # None: 20 / ds
     assert job.data.patch_size in (24 * ds, 64)  # 64: the quickstart's CPU patches

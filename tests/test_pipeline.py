@@ -154,8 +154,7 @@ def test_peak_check_reads_a_member_checkpoint_alone(tiny_ensemble):
 def test_batched_inference_gives_the_same_poses(tiny_ensemble, tmp_path):
     from sldstar.pipelines.localize import evaluate_ensemble, find_ensemble_dir
 
-    cfg, run_dir = tiny_ensemble.cfg, tiny_ensemble.run_dir
-    ens = find_ensemble_dir(run_dir)
+    ens = find_ensemble_dir(tiny_ensemble.run_dir)
     # a low detection threshold so the barely trained tiny networks give the solver something to work with
     poses = {}
     for mode in ("sequential", "batched"):

@@ -16,7 +16,7 @@ e.g. ``scene6 scene6-000-125 landmarks/landmarks-1000v10 landmarks/visibility-10
 landmarks are ``<scene>/<landmark_config>.txt`` of the data set (the release's ``landmarks-1000v10.txt``).
 
 The released networks are SLD* at 8x stride trained on [0, 1] images (the official loader does not normalise,
-spec section 4.1), so an imported member is built with ``normalize_input=none`` and a raw output. The ensemble
+``dataloader/indoor6.py``), so an imported member is built with ``normalize_input=none`` and a raw output. The ensemble
 folder records the official 3dv24 inference (``solver=official``: global centroid, raw peak > sqrt(0.3), weights
 v^2, 125 P3P RANSAC hypotheses) as its evaluation settings; ``--solver prosac`` records the paper's instead
 (either can be changed per run: ``localize.py run_dir=<folder> solver=prosac``).

@@ -262,8 +262,9 @@ def read_image(path: str | Path, expected_size: tuple[int, int] | None = None,
 
     Grayscale, palette and RGBA files are converted as PIL's ``convert("RGB")`` does. ``expected_size`` (W, H):
     the size the intrinsics file states; another size raises (it would silently break the intrinsics scaling).
-    ``resize_to`` (W', H'): stretch with PIL BILINEAR, the official loader's resize (spec 1.3). Any decoding
-    failure (missing, truncated, not an image) raises :class:`SceneFormatError` naming the file.
+    ``resize_to`` (W', H'): stretch with PIL BILINEAR, the official loader's resize
+    (``Indoor6._load_and_resize_image``). Any decoding failure (missing, truncated, not an image) raises
+    :class:`SceneFormatError` naming the file.
     """
     path = Path(path)
     _require_file(path, "image file")
@@ -278,7 +279,8 @@ def read_image(path: str | Path, expected_size: tuple[int, int] | None = None,
     except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as err:
         raise SceneFormatError(path, f"cannot decode image ({type(err).__name__}: {err})") from err
     if resize_to is not None and rgb.size != tuple(resize_to):
-        # PIL's BILINEAR is an antialiasing filter when shrinking; OpenCV/torch bilinear differ (spec 1.3).
+        # PIL's BILINEAR is an antialiasing filter when shrinking; OpenCV/torch bilinear differ
+        # (the official Indoor6._load_and_resize_image uses PIL's).
         rgb = rgb.resize(tuple(resize_to), resample=Image.BILINEAR)
     return np.array(rgb, dtype=np.uint8)  # a writable copy (np.asarray of a PIL image is read-only)
 
