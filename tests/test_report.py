@@ -45,7 +45,8 @@ def solver_sweep(tiny_ensemble, tmp_path_factory):
         cfg = tiny_ensemble.cfg.copy()
         cfg.solver.weight_exponent = float(exponent)
         (job / ".hydra" / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
-        evaluate_ensemble(tiny_ensemble.ensemble_dir, solver_cfg=cfg.solver, out_dir=job, progress=False)
+        evaluate_ensemble(tiny_ensemble.ensemble_dir, {"solver": {"weight_exponent": float(exponent)}}, out_dir=job,
+                          progress=False)
     return sweep
 
 

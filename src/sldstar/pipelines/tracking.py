@@ -29,8 +29,7 @@ from lightning.pytorch.loggers import CSVLogger, MLFlowLogger, TensorBoardLogger
 from omegaconf import DictConfig
 
 from sldstar.pipelines.artifacts import plain_config as _plain
-
-LOGGER_KINDS = ("csv", "tensorboard", "mlflow", "wandb", "none")
+from sldstar.pipelines.validate import LOGGER_KINDS
 
 
 def make_logger(cfg: DictConfig, run_dir: Path, group: str, name: str, job_type: str = "member"):

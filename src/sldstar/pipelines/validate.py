@@ -39,7 +39,7 @@ from sldstar.visibility.mesh_visibility import MeshVisibilityConfig
 
 SCENE_KINDS = ("synthetic", "indoor6", "imported")
 LABEL_SOURCES = ("mesh", "sfm", "sfm_depth", "file")  # visibility.source (file: visibility=release)
-LOGGER_KINDS = ("wandb", "csv", "none")
+LOGGER_KINDS = ("csv", "tensorboard", "mlflow", "wandb", "none")  # sldstar.pipelines.tracking.make_logger
 WANDB_MODES = ("auto", "online", "offline", "disabled")
 LOSS_REDUCTIONS = ("sum", "mean")
 # set by the training code itself (train.fit_member), not by the trainer group
@@ -408,7 +408,8 @@ def _trainer(c: _Checker, trainer) -> None:
 
 def _logger(c: _Checker, logger) -> None:
     c.table("logger", logger, {"kind": choice(LOGGER_KINDS), "project": text(), "mode": choice(WANDB_MODES),
-                               "save_dir": optional(text())}, required=("kind",))
+                               "save_dir": optional(text()), "experiment": optional(text()),
+                               "tracking_uri": optional(text())}, required=("kind",))
 
 
 def _solver(c: _Checker, solver) -> None:
