@@ -16,6 +16,7 @@ def main() -> None:
     parser.add_argument("--threshold", type=float, default=0.3, help="detection threshold on the peak value")
     args = parser.parse_args()
 
+    # imported once the arguments are read: --help and a bad argument answer without loading torch (seconds)
     from sldstar.evaluation.peak_check import check_checkpoint
 
     offsets, about = check_checkpoint(args.checkpoint, split=args.split, max_images=args.images or None)

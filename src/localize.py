@@ -6,6 +6,8 @@ from omegaconf import DictConfig
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="localize")
 def main(cfg: DictConfig):
+    # imported once Hydra has parsed the command line: --help, --cfg and a bad override answer without
+    # loading torch and Lightning (seconds)
     from sldstar.pipelines.localize import run
 
     return run(cfg)

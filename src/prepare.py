@@ -6,6 +6,8 @@ from omegaconf import DictConfig
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="prepare")
 def main(cfg: DictConfig):
+    # imported once Hydra has parsed the command line: --help, --cfg and a bad override answer without
+    # loading open3d, pycolmap and the scene generator (seconds)
     from sldstar.pipelines.prepare import run
 
     return run(cfg)

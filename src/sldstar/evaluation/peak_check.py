@@ -17,7 +17,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 from torch.utils.data import DataLoader
+
+from sldstar.data.datamodule import FullImageDataset, evenly_spaced
+from sldstar.data.image_cache import load_or_build_image_cache
+from sldstar.models.lightning_module import load_detector
+from sldstar.pipelines.prepare import prepare_from_config
 
 
 @dataclass
@@ -79,13 +85,6 @@ def check_checkpoint(checkpoint: str | Path, split: str = "train", max_images: i
 
     Returns the offsets and a description (checkpoint, split, scene, landmarks) for printing.
     """
-    from omegaconf import OmegaConf
-
-    from sldstar.data.datamodule import FullImageDataset, evenly_spaced
-    from sldstar.data.image_cache import load_or_build_image_cache
-    from sldstar.models.lightning_module import load_detector
-    from sldstar.pipelines.prepare import prepare_from_config
-
     checkpoint = Path(checkpoint)
     module = load_detector(checkpoint)
     config = checkpoint.parent.parent / "config.yaml"

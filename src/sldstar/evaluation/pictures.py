@@ -7,13 +7,20 @@ import logging
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
+from sldstar.geometry import project
 from sldstar.io_utils import atomic_path
+from sldstar.scene.colmap import read_model
+from sldstar.scene.indoor6 import read_image
+from sldstar.visibility.tsdf import read_mesh
 
 log = logging.getLogger(__name__)
 
 
 def _pyplot():
+    # here, not at the top: the non-interactive backend must be chosen before pyplot is imported, and a module
+    # that imports this one must not have its backend switched
     import matplotlib
 
     matplotlib.use("Agg")
@@ -67,11 +74,6 @@ def landmark_patches(scene, landmark_xyz: np.ndarray, visibility_rows: dict[str,
 
     visibility_rows: source -> (M,) bool row of the landmark's visibility; columns: frames to draw from (train).
     """
-    from PIL import Image
-
-    from sldstar.geometry import project
-    from sldstar.scene.indoor6 import read_image
-
     plt = _pyplot()
     rng = np.random.default_rng(seed)
     sources = list(visibility_rows)
@@ -113,9 +115,6 @@ def picture_paths(prepared) -> tuple[Path, Path]:
 
 def draw_pictures(prepared) -> list[Path]:
     """Both pictures for a prepared scene (at :func:`picture_paths`); ``prepare`` runs this as a keyed stage."""
-    from sldstar.scene.colmap import read_model
-    from sldstar.visibility.tsdf import read_mesh
-
     scene = prepared.scene
     top, mosaic = picture_paths(prepared)
     landmarks = prepared.landmarks

@@ -19,8 +19,10 @@ import numpy as np
 import torch
 
 from sldstar.localization.detections import DetectionConfig, extract_detections
+from sldstar.models.lightning_module import load_detector
 
 INFERENCE_MODES = ("sequential", "batched")
+ENSEMBLE_POINTER = "ensemble_dir.txt"  # a run folder's pointer to its ensemble folder
 
 
 @dataclass
@@ -41,8 +43,6 @@ class Ensemble:
     """The trained members of one ensemble folder (see sldstar.pipelines.train), in evaluation mode."""
 
     def __init__(self, members: list, device: str | torch.device = "cpu"):
-        from sldstar.models.lightning_module import LandmarkDetectorModule  # noqa: F401 (type)
-
         if not members:
             raise ValueError("an ensemble needs at least one member")
         self.device = torch.device(device)
@@ -61,8 +61,6 @@ class Ensemble:
 
     @classmethod
     def from_dir(cls, ensemble_dir: str | Path, device="cpu") -> Ensemble:
-        from sldstar.models.lightning_module import load_detector
-
         ensemble_dir = Path(ensemble_dir)
         manifest_path = ensemble_dir / "ensemble.json"
         if not manifest_path.is_file():
@@ -127,3 +125,16 @@ class Ensemble:
             detected.append(det.detected.cpu())
         return EnsembleDetections(torch.cat(peaks, 1).numpy(), torch.cat(uvs, 1).numpy(),
                                   torch.cat(detected, 1).numpy(), self.landmark_ids)
+
+
+def find_ensemble_dir(run_dir) -> Path:
+    """Accept an ensemble folder or a run folder (a training run or a localize output, which record their ensemble
+    in ensemble_dir.txt)."""
+    run_dir = Path(run_dir)
+    if (run_dir / "ensemble.json").is_file():
+        return run_dir
+    pointer = run_dir / ENSEMBLE_POINTER
+    if pointer.is_file():
+        return Path(pointer.read_text().strip())
+    raise FileNotFoundError(f"{run_dir}: neither an ensemble folder (ensemble.json) nor a run folder "
+                            f"({ENSEMBLE_POINTER})")

@@ -18,9 +18,10 @@ import numpy as np
 import torch
 from PIL import Image
 
-from sldstar.geometry import scale_intrinsics
+from sldstar.geometry import project, scale_intrinsics
+from sldstar.io_utils import atomic_path
 from sldstar.localization.detections import DetectionConfig, detection_weights
-from sldstar.localization.ensemble import Ensemble
+from sldstar.localization.ensemble import Ensemble, find_ensemble_dir
 from sldstar.localization.settings import resolve_settings
 from sldstar.localization.solver import SolverConfig, solve_pose
 
@@ -119,8 +120,6 @@ class Localizer:
         (sldstar.localization.settings). ``overrides`` replace single settings: ``detection_threshold``,
         ``window``, ``detection_method``, ``inference``, and ``solver`` (a SolverConfig replaces the run's
         solver, a dict of SolverConfig fields changes those fields only)."""
-        from sldstar.pipelines.localize import find_ensemble_dir
-
         unknown = sorted(set(overrides) - {"solver", "detection_threshold", "window", "detection_method",
                                            "inference"})
         if unknown:
@@ -185,13 +184,13 @@ class Localizer:
              R_gt: np.ndarray | None = None, t_gt: np.ndarray | None = None) -> Path:
         """The paper's Fig. 6: detections over the query (inliers green, outliers red; size ~ weight) and, given
         the true pose, the true landmark projections (white crosses) joined to their detections."""
+        # here, not at the top: only the figure needs matplotlib, and its non-interactive backend must be chosen
+        # before pyplot is imported without switching the backend of the program that uses this API
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        from sldstar.geometry import project
-        from sldstar.io_utils import atomic_path
 
         fig, ax = plt.subplots(figsize=(image_HW3.shape[1] / 100, image_HW3.shape[0] / 100), dpi=100)
         ax.imshow(image_HW3)

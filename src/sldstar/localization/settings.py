@@ -30,6 +30,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from omegaconf import OmegaConf
+
 from sldstar.io_utils import atomic_write_text
 from sldstar.localization.detections import DetectionConfig
 from sldstar.localization.ensemble import INFERENCE_MODES
@@ -119,8 +121,6 @@ class EvaluationSettings:
 
 def _train_config_settings(cfg) -> dict:
     """The evaluation settings of a (plain or OmegaConf) train config, in the layout of evaluation.json."""
-    from omegaconf import OmegaConf
-
     cfg = OmegaConf.create(cfg) if not OmegaConf.is_config(cfg) else cfg
     return {"split": cfg.eval_split, "inference": cfg.ensemble.inference,
             "solver": OmegaConf.to_container(cfg.solver, resolve=True)}
@@ -129,8 +129,6 @@ def _train_config_settings(cfg) -> dict:
 def recorded_settings(folder: str | Path) -> tuple[dict, Path] | None:
     """The evaluation settings a run, localize output or ensemble folder records (layout of evaluation.json),
     and the file they were read from; None if it records none."""
-    from omegaconf import OmegaConf
-
     folder = Path(folder)
     path = folder / SETTINGS_FILE
     if path.is_file():

@@ -42,6 +42,8 @@ from urllib.parse import urlparse
 
 import timm
 import torch
+from huggingface_hub import constants as hf_constants  # timm's own hub client (a timm dependency)
+from huggingface_hub import try_to_load_from_cache
 from torch import nn
 
 from sldstar.models.errors import ModelConfigError, PretrainedWeightsUnavailableError, UnknownBackboneError
@@ -307,18 +309,13 @@ def _pretrained_overlay(name: str, pretrained_file: str | os.PathLike | None) ->
 def _cached_weights(cfg) -> str | None:
     """A local copy of the weights of a timm pretrained cfg, or None: the HF hub cache, then torch hub's."""
     if cfg.hf_hub_id:
-        try:
-            from huggingface_hub import try_to_load_from_cache
-        except ImportError:  # timm then uses the url
-            try_to_load_from_cache = None
-        if try_to_load_from_cache is not None:
-            repo_id, _, revision = cfg.hf_hub_id.partition("@")
-            # timm prefers safetensors, then the torch pickle (timm.models._hub.load_state_dict_from_hf).
-            names = [cfg.hf_hub_filename] if cfg.hf_hub_filename else ["model.safetensors", "pytorch_model.bin"]
-            for filename in names:
-                found = try_to_load_from_cache(repo_id, filename, revision=revision or None)
-                if isinstance(found, str) and os.path.isfile(found):
-                    return found
+        repo_id, _, revision = cfg.hf_hub_id.partition("@")
+        # timm prefers safetensors, then the torch pickle (timm.models._hub.load_state_dict_from_hf).
+        names = [cfg.hf_hub_filename] if cfg.hf_hub_filename else ["model.safetensors", "pytorch_model.bin"]
+        for filename in names:
+            found = try_to_load_from_cache(repo_id, filename, revision=revision or None)
+            if isinstance(found, str) and os.path.isfile(found):
+                return found
     if cfg.url:
         candidate = Path(torch.hub.get_dir()) / "checkpoints" / os.path.basename(urlparse(cfg.url).path)
         if candidate.is_file():
@@ -330,19 +327,11 @@ def _hub_offline() -> bool:
     flag = os.environ.get("HF_HUB_OFFLINE", "") or os.environ.get("TRANSFORMERS_OFFLINE", "")
     if flag.strip().upper() in {"1", "ON", "YES", "TRUE"}:
         return True
-    try:
-        from huggingface_hub import constants
-    except ImportError:
-        return False
-    return bool(constants.HF_HUB_OFFLINE)
+    return bool(hf_constants.HF_HUB_OFFLINE)
 
 
 def _hub_endpoint() -> str:
-    try:
-        from huggingface_hub import constants
-    except ImportError:
-        return os.environ.get("HF_ENDPOINT", "https://huggingface.co")
-    return constants.ENDPOINT
+    return hf_constants.ENDPOINT
 
 
 def _proxy_configured() -> bool:

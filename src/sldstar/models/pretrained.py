@@ -18,6 +18,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
+import timm
 import torch
 from torch import nn
 
@@ -169,8 +170,6 @@ def packaged_weights(name: str) -> PackagedWeights:
 def load_packaged_weights(body: nn.Module, name: str) -> PackagedWeights:
     """Load the packaged ImageNet weights of ``name`` into a timm model built with ``pretrained=False`` (a
     classifier or its ``features_only`` version, before any stride surgery). Returns the weights' record."""
-    import timm
-
     weights = packaged_weights(name)
     # Map onto the full classifier's names, so that every tensor of the file is checked, then keep what the model
     # has: a feature model lacks CLASSIFIER_MODULES, nothing else.

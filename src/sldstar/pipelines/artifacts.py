@@ -25,6 +25,7 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 import filelock
+from omegaconf import DictConfig, OmegaConf
 
 from sldstar.io_utils import (
     atomic_write_text,
@@ -44,8 +45,6 @@ LOCKS_DIR = ".locks"
 
 def plain_config(cfg) -> dict:
     """A resolved plain dict of an OmegaConf config (or a copy of a plain mapping; None -> {})."""
-    from omegaconf import DictConfig, OmegaConf
-
     return OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg or {})
 
 

@@ -38,21 +38,29 @@ from pathlib import Path
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
 
-from sldstar.geometry import matrix_to_quat_wxyz
+from sldstar.data.image_cache import load_resized_image, training_intrinsics
+from sldstar.evaluation.metrics import detection_metrics, localization_metrics, pose_errors
+from sldstar.geometry import matrix_to_quat_wxyz, project
 from sldstar.io_utils import array_hash, atomic_path, atomic_write_text, config_hash, zip_problem
+from sldstar.localization.detections import detection_weights
+from sldstar.localization.ensemble import ENSEMBLE_POINTER, Ensemble, find_ensemble_dir
 from sldstar.localization.settings import DETECTION_KEYS, TOP_KEYS, EvaluationSettings, resolve_settings
+from sldstar.localization.solver import solve_pose
 from sldstar.pipelines.artifacts import DIGESTS_FILE, FileDigests, plain_config
 from sldstar.pipelines.members import checkpoint_digest
 from sldstar.pipelines.tracking import finish_logger, hydra_run_dir, log_job_overrides, make_logger
 from sldstar.pipelines.validate import validate_config
+from sldstar.scene.colmap import write_posed_images
+from sldstar.scene.indoor6 import Indoor6Scene
+from sldstar.visibility.quality import exact_visibility_of_frames
 
 log = logging.getLogger(__name__)
 
 POSES_HEADER = ("# image_name success rot_err_deg trans_err_m num_detections num_inliers "
                 "qw qx qy qz tx ty tz  (estimated cam_from_world; NaN on failure)")
 COLMAP_DIR = "poses_colmap"  # the estimated poses as a COLMAP text model
-ENSEMBLE_POINTER = "ensemble_dir.txt"  # a run folder's pointer to its ensemble folder
 
 
 def resolve_device(device: str) -> str:
@@ -133,10 +141,6 @@ def _run_networks(ensemble, scene, frame_ids: np.ndarray, detection: dict, infer
                   progress: bool) -> dict:
     """Decode each frame, run the ensemble and the heatmap detection on it, timing each step (the arrays of
     predict)."""
-    from tqdm import tqdm
-
-    from sldstar.data.image_cache import load_resized_image, training_intrinsics
-
     n, N = len(frame_ids), len(ensemble.landmark_ids)
     out = {"peak": np.zeros((n, N), np.float32), "uv": np.zeros((n, N, 2), np.float32),
            "detected": np.zeros((n, N), bool), "K": np.zeros((n, 3, 3)), "time_decode": np.zeros(n),
@@ -174,14 +178,6 @@ def evaluate_ensemble(run_dir, settings: EvaluationSettings | dict | None = None
     (EvaluationSettings), or changes to the folder's recorded ones (a dict in the layout of evaluation.json,
     e.g. ``{"solver": {"weight_exponent": 1.0}}``), or None for the recorded ones as they are.
     """
-    from sldstar.evaluation.metrics import detection_metrics, localization_metrics, pose_errors
-    from sldstar.geometry import project
-    from sldstar.localization.detections import detection_weights
-    from sldstar.localization.ensemble import Ensemble
-    from sldstar.localization.solver import solve_pose
-    from sldstar.scene.indoor6 import Indoor6Scene
-    from sldstar.visibility.quality import exact_visibility_of_frames
-
     ensemble_dir = find_ensemble_dir(run_dir)
     out_dir = Path(out_dir or ensemble_dir)
     if not isinstance(settings, EvaluationSettings):
@@ -298,8 +294,6 @@ def _detection_table(names, uv, uv_gt, on_visible, truly_visible_Nn) -> str:
 def write_colmap_poses(model_dir: Path, scene, frame_ids: np.ndarray, R: np.ndarray, t: np.ndarray) -> None:
     """The estimated poses (cam_from_world) of ``frame_ids`` as a COLMAP text model with the images' own
     intrinsics, named as the scene's image files (so COLMAP's GUI shows them with ``<scene>/images``)."""
-    from sldstar.scene.colmap import write_posed_images
-
     frames = [scene.frames[j] for j in frame_ids]
     write_posed_images(model_dir, [f.name for f in frames], np.array([f.K for f in frames]).reshape(-1, 3, 3),
                        np.array([f.width for f in frames], int), np.array([f.height for f in frames], int),
@@ -318,19 +312,6 @@ def metrics_table(scene_name: str, m: dict) -> str:
            f"{m.get('median_angular_err_deg', nan):.4g} | {m.get('detections_per_image', nan):.1f} | "
            f"{m['time_per_image_s']:.3f} |")
     return "\n".join([head, sep, row])
-
-
-def find_ensemble_dir(run_dir) -> Path:
-    """Accept an ensemble folder or a run folder (a training run or a localize output, which record their ensemble
-    in ensemble_dir.txt)."""
-    run_dir = Path(run_dir)
-    if (run_dir / "ensemble.json").is_file():
-        return run_dir
-    pointer = run_dir / ENSEMBLE_POINTER
-    if pointer.is_file():
-        return Path(pointer.read_text().strip())
-    raise FileNotFoundError(f"{run_dir}: neither an ensemble folder (ensemble.json) nor a run folder "
-                            f"({ENSEMBLE_POINTER})")
 
 
 def requested_settings(cfg: DictConfig) -> dict:

@@ -31,7 +31,9 @@ from pathlib import Path
 import numpy as np
 from omegaconf import DictConfig
 
+from sldstar.evaluation.pictures import draw_pictures, picture_paths
 from sldstar.io_utils import array_hash, atomic_write_text, config_hash
+from sldstar.landmarks.selection import SelectionConfig, select_from_model, sfm_visibility
 from sldstar.pipelines.artifacts import (
     DIGESTS_FILE,
     FileDigests,
@@ -41,6 +43,8 @@ from sldstar.pipelines.artifacts import (
     scene_lock_file,
 )
 from sldstar.pipelines.artifacts import plain_config as _plain
+from sldstar.pipelines.validate import validate_config
+from sldstar.scene.colmap import read_model
 from sldstar.scene.indoor6 import (
     Indoor6Scene,
     SceneFormatError,
@@ -48,8 +52,27 @@ from sldstar.scene.indoor6 import (
     read_landmarks,
     read_visibility,
     session_of,
+    write_landmarks,
+    write_visibility,
 )
-from sldstar.visibility.depth_alignment import depth_at_image_size
+from sldstar.scene.synthetic import SyntheticSceneConfig, generate_scene, ground_truth_mesh_path
+from sldstar.visibility.depth_alignment import (
+    DepthAlignmentConfig,
+    DepthDataError,
+    align_depths,
+    depth_at_image_size,
+    track_length_mask,
+)
+from sldstar.visibility.mesh_visibility import MeshVisibilityConfig, mesh_visibility
+from sldstar.visibility.quality import (
+    GT_MAX_OFFSET_M,
+    ground_truth_visibility,
+    label_quality,
+    mesh_accuracy,
+    quality_table,
+)
+from sldstar.visibility.sfm_depth import sfm_depth_visibility
+from sldstar.visibility.tsdf import fuse_tsdf, read_mesh, write_mesh
 
 log = logging.getLogger(__name__)
 
@@ -70,8 +93,6 @@ def ensure_scene(scene_cfg, progress: bool = True) -> Indoor6Scene:
     scene_cfg = _plain(scene_cfg)
     root = Path(scene_cfg["root"])
     if scene_cfg["kind"] == "synthetic":
-        from sldstar.scene.synthetic import SyntheticSceneConfig, generate_scene
-
         gen_cfg = SyntheticSceneConfig(**scene_cfg.get("generator", {}))
         with hold_lock(scene_lock_file(root, scene_cfg["name"]), f"scene {scene_cfg['name']}"):
             remove_stale_generation(root, scene_cfg["name"])
@@ -185,9 +206,6 @@ def camera_arrays(scene: Indoor6Scene):
 
 def landmark_stage(scene: Indoor6Scene, scene_cfg: dict, inputs: SceneInputs | None = None) -> tuple[str, Path, Path]:
     """Landmark selection and the SfM-track labels; reads the SfM model and the frames' COLMAP names."""
-    from sldstar.landmarks.selection import SelectionConfig, select_from_model, sfm_visibility
-    from sldstar.scene.colmap import read_model
-
     inputs = inputs or SceneInputs(scene)
     num = int(scene_cfg["num_landmarks"])
     sel_cfg = SelectionConfig(**scene_cfg.get("selection", {}))
@@ -199,8 +217,6 @@ def landmark_stage(scene: Indoor6Scene, scene_cfg: dict, inputs: SceneInputs | N
     sfm_vis_path = scene.visibility_path(num, tag, "_sfm")
 
     def compute():
-        from sldstar.scene.indoor6 import write_landmarks, write_visibility
-
         model = read_model(scene.colmap_dir())
         sessions = np.array([session_of(n) for n in model.image_names])
         selected, _ = select_from_model(model.xyz, model.track_offsets, model.track_images, model.R, model.t,
@@ -251,8 +267,6 @@ class DepthSource:
 def depth_errors_named(scene: Indoor6Scene, files: list[Path | None]):
     """Re-raise a DepthDataError about one image's depth map (``err.frame``) as a SceneFormatError naming its file
     and the image's size: the visibility package knows images by index only."""
-    from sldstar.visibility.depth_alignment import DepthDataError
-
     try:
         yield
     except DepthDataError as err:
@@ -277,10 +291,6 @@ def mesh_stage(scene: Indoor6Scene, scene_cfg: dict, progress: bool = True,
                inputs: SceneInputs | None = None) -> tuple[Path, DepthSource, Path]:
     """Depth alignment + TSDF fusion; reads the SfM model, the depth maps, every camera and the train split.
     Returns the mesh, the aligned depth and the alignment record."""
-    from sldstar.scene.colmap import read_model
-    from sldstar.visibility.depth_alignment import DepthAlignmentConfig, align_depths, track_length_mask
-    from sldstar.visibility.tsdf import fuse_tsdf, write_mesh
-
     files = depth_files(scene)
     if not any(f is not None for f in files):
         raise FileNotFoundError(
@@ -346,8 +356,6 @@ def visibility_stage(scene, source, num, tag, lm_path, sfm_vis_path, mesh_info, 
                      inputs: SceneInputs | None = None) -> Path:
     """Labels of one source; reads the landmarks, every camera and the mesh (mesh) or the SfM labels and the
     aligned depth maps (sfm_depth)."""
-    from sldstar.scene.indoor6 import write_visibility
-
     if source == "sfm":
         return sfm_vis_path
     inputs = inputs or SceneInputs(scene)
@@ -367,14 +375,9 @@ def visibility_stage(scene, source, num, tag, lm_path, sfm_vis_path, mesh_info, 
     def compute():
         landmarks = read_landmarks(lm_path)
         if source == "mesh":
-            from sldstar.visibility.mesh_visibility import MeshVisibilityConfig, mesh_visibility
-            from sldstar.visibility.tsdf import read_mesh
-
             vis = mesh_visibility(read_mesh(mesh_path), landmarks, K, R, t, W, H, MeshVisibilityConfig(**params),
                                   progress=True)
         elif source == "sfm_depth":
-            from sldstar.visibility.sfm_depth import sfm_depth_visibility
-
             sfm_vis = read_visibility(sfm_vis_path, shape=(num, scene.num_images))
             with depth_errors_named(scene, depth.files):
                 vis, _normals = sfm_depth_visibility(sfm_vis, landmarks, K, R, t, W, H, depth.metric,
@@ -393,16 +396,6 @@ def visibility_stage(scene, source, num, tag, lm_path, sfm_vis_path, mesh_info, 
 
 
 def label_quality_stage(prepared: PreparedScene, scene_cfg: dict) -> Path | None:
-    from sldstar.scene.synthetic import ground_truth_mesh_path
-    from sldstar.visibility.quality import (
-        GT_MAX_OFFSET_M,
-        ground_truth_visibility,
-        label_quality,
-        mesh_accuracy,
-        quality_table,
-    )
-    from sldstar.visibility.tsdf import read_mesh
-
     scene = prepared.scene
     gt_mesh = ground_truth_mesh_path(scene.root, scene.name)
     if not gt_mesh.exists():
@@ -445,8 +438,6 @@ def label_quality_stage(prepared: PreparedScene, scene_cfg: dict) -> Path | None
 def pictures_stage(prepared: PreparedScene) -> list[Path]:
     """The top view and the landmark patch mosaic; reads the landmarks, the SfM model, the mesh, the labels, the
     train cameras and the train images."""
-    from sldstar.evaluation.pictures import draw_pictures, picture_paths
-
     scene, inputs = prepared.scene, prepared.inputs
     train = scene.split_indices("train")
     key = {"landmarks": inputs.file(prepared.landmarks_path), "model": inputs.model(),
@@ -517,8 +508,6 @@ def prepare_from_config(cfg: DictConfig) -> PreparedScene:
 
 
 def run(cfg: DictConfig) -> None:
-    from sldstar.pipelines.validate import validate_config  # imports every module whose settings it checks
-
     validate_config(cfg)
     prepared = prepare_from_config(cfg)
     print(f"landmarks: {prepared.landmarks_path}")

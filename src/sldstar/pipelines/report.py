@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from omegaconf import OmegaConf
 
 from sldstar.io_utils import atomic_path, atomic_write_text
 
@@ -70,8 +72,6 @@ class Job:
 
 def _sweep_values(value) -> list[str]:
     """Expand a sweeper value ('a,b,c', 'range(0,4)', a list) with Hydra's own override parser."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-
     text = ",".join(map(str, value)) if isinstance(value, list) else str(value)
     override = OverridesParser.create().parse_override(f"key={text}")
     if override.is_sweep_override():
@@ -94,8 +94,6 @@ def expected_jobs(sweep: Path) -> list[tuple[str, ...]]:
 
 def _resolved(cfg_file: Path) -> dict:
     """A job's saved config with interpolations (e.g. ${paths.data_dir}) resolved where possible."""
-    from omegaconf import OmegaConf
-
     cfg = OmegaConf.load(cfg_file)
     try:
         return OmegaConf.to_container(cfg, resolve=True)
@@ -238,6 +236,8 @@ def recall_by_scene(jobs: list[Job]) -> tuple[str, str]:
 
 
 def _plt():
+    # here, not at the top: the non-interactive backend must be chosen before pyplot is imported, and a module
+    # that imports this one (a notebook) must not have its backend switched
     import matplotlib
 
     matplotlib.use("Agg")
@@ -377,7 +377,7 @@ def report(sweeps: list[Path], out_dir: Path | None = None, use_wandb: bool = Fa
         for j in bad:
             print(f"  - {j.label}: {j.status} ({j.folder or j.sweep})")
     if use_wandb:
-        import wandb
+        import wandb  # only for --wandb: a heavy import the tables and plots do not need
 
         run = wandb.init(project="sldstar", job_type="report", name=f"report-{Path(sweeps[0]).name}")
         run.log({"jobs": _wandb_table(csv_text), "recall_by_scene": _wandb_table(scene_csv),
@@ -387,7 +387,7 @@ def report(sweeps: list[Path], out_dir: Path | None = None, use_wandb: bool = Fa
 
 
 def _wandb_table(csv_text: str):
-    import wandb
+    import wandb  # only for --wandb (see report)
 
     rows = list(csv.reader(io.StringIO(csv_text)))
     return wandb.Table(columns=rows[0], data=rows[1:])

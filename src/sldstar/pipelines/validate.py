@@ -271,6 +271,7 @@ def _prepare(c: _Checker, prep) -> None:
 
 
 def _backbone(c: _Checker, backbone) -> None:
+    # torch / Lightning / timm: imported inside the check (see the note at the top)
     import timm
 
     from sldstar.models.backbones import PRETRAINED_MODES, STRIDE_MODES
@@ -284,6 +285,7 @@ def _backbone(c: _Checker, backbone) -> None:
 
 
 def _model(c: _Checker, model) -> None:
+    # torch / Lightning / timm: imported inside the check (see the note at the top)
     from sldstar.models.detectors import DETECTORS, NORMALIZE_MODES
     from sldstar.models.heads import OUTPUT_ACTIVATIONS
 
@@ -304,6 +306,7 @@ def _model(c: _Checker, model) -> None:
 
 
 def _ensemble(c: _Checker, ens, scene, vis) -> None:
+    # torch / Lightning / timm: imported inside the check (see the note at the top)
     from sldstar.localization.ensemble import INFERENCE_MODES
 
     ens = c.table("ensemble", ens, {
@@ -331,6 +334,7 @@ def _data(c: _Checker, data, model) -> None:
     focal = data.get("focal_range")
     if list_of(number(0, lo_open=True), 2)(focal) is None and not focal[0] <= focal[1]:
         c.add("data.focal_range", focal, "[low, high] with low <= high")
+    # torch / Lightning / timm: imported inside the check (see the note at the top)
     from sldstar.models.detectors import DETECTORS, heatmap_stride
 
     patch = data.get("patch_size")
@@ -346,6 +350,7 @@ def _data(c: _Checker, data, model) -> None:
 
 
 def _optim(c: _Checker, optim, model) -> None:
+    # torch / Lightning / timm: imported inside the check (see the note at the top)
     from sldstar.models.lightning_module import DEFAULT_OPTIM, LOSSES, SIGMOID_LOSSES
 
     optim = c.table("optim", optim, {
@@ -361,6 +366,7 @@ def _optim(c: _Checker, optim, model) -> None:
 
 
 def _precision_values() -> tuple:
+    # torch / Lightning / timm: imported inside the check (see the note at the top)
     from sldstar.models.precision import AUTO
 
     try:  # Lightning's accepted values (a private Literal; if it moves, Lightning checks them itself)
@@ -375,6 +381,7 @@ def _precision_values() -> tuple:
 
 
 def _trainer(c: _Checker, trainer) -> None:
+    # torch / Lightning / timm: imported inside the check (see the note at the top)
     import lightning as L
 
     from sldstar.pipelines.members import guard_raised
@@ -413,6 +420,7 @@ def _logger(c: _Checker, logger) -> None:
 
 
 def _solver(c: _Checker, solver) -> None:
+    # torch / Lightning / timm: imported inside the check (see the note at the top)
     from sldstar.localization.detections import DETECTION_METHODS
     from sldstar.localization.solver import SolverConfig
 
@@ -442,6 +450,7 @@ def _top_level(task: str) -> dict[str, Check]:
     if task == "prepare":
         return seed
     if task == "localize":
+        # torch / Lightning / timm: imported inside the check (see the note at the top)
         from sldstar.localization.ensemble import INFERENCE_MODES
 
         return {**seed, "run_dir": text(), "split": choice((*SPLITS, "all")), "inference": choice(INFERENCE_MODES),

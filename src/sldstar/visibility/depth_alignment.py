@@ -28,6 +28,7 @@ from typing import NamedTuple
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from sldstar.geometry import project
 from sldstar.scene.indoor6 import SceneFormatError
@@ -372,8 +373,6 @@ def align_depths(load_depth: DepthLoader, K, R, t, obs_frame, obs_xy, obs_xyz,
     attempted = loaded = 0
     frames = range(m)
     if progress:
-        from tqdm import tqdm
-
         frames = tqdm(frames, desc="align depth", unit="img")
     for j in frames:
         sel = order[starts[j]:starts[j + 1]]

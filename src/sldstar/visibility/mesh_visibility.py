@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
+from tqdm import tqdm
 
 from sldstar.geometry import camera_center, inside_image, project_many
 from sldstar.visibility.depth_alignment import as_cameras
@@ -118,8 +119,6 @@ def mesh_visibility(mesh, landmarks, K, R, t, width, height, cfg: MeshVisibility
     images_per_batch = max(1, chunk // n)
     batches = range(0, m, images_per_batch)
     if progress:
-        from tqdm import tqdm
-
         batches = tqdm(batches, desc="mesh visibility", unit="batch")
     for b0 in batches:
         b1 = min(b0 + images_per_batch, m)

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
+import open3d as o3d
+
+from sldstar.visibility.mesh_visibility import MeshRaycaster, MeshVisibilityConfig, mesh_visibility
+from sldstar.visibility.tsdf import read_mesh
 
 
 def _ratio(num, den):
@@ -92,10 +96,6 @@ def ground_truth_visibility(gt_mesh, landmarks_N3, K, R, t, width, height,
     visible nowhere. The snapped points are tested with :func:`mesh_visibility` and tight tolerances.
     Returns (visibility (N, M) bool, distance of each landmark to the surface (N,) in metres).
     """
-    import open3d as o3d
-
-    from sldstar.visibility.mesh_visibility import MeshRaycaster, MeshVisibilityConfig, mesh_visibility
-
     caster = MeshRaycaster(gt_mesh)
     closest = caster.scene.compute_closest_points(o3d.core.Tensor(np.asarray(landmarks_N3, np.float32)))
     snapped = closest["points"].numpy().astype(np.float64)
@@ -110,8 +110,9 @@ def ground_truth_visibility(gt_mesh, landmarks_N3, K, R, t, width, height,
 def exact_visibility_of_frames(scene, landmarks_N3, frame_ids) -> np.ndarray | None:
     """(N, n) bool: whether each landmark is truly visible in each of the given frames, by the exact mesh of a
     synthetic scene (``data/ground_truth/<scene>/mesh.ply``); None for a scene without one (e.g. Indoor-6)."""
+    # here, not at the top: sldstar.scene.synthetic imports sldstar.visibility (its statistics cast rays on the
+    # mesh), so a module-level import would be a cycle
     from sldstar.scene.synthetic import ground_truth_mesh_path
-    from sldstar.visibility.tsdf import read_mesh
 
     path = ground_truth_mesh_path(scene.root, scene.name)
     if not path.exists():
@@ -127,10 +128,6 @@ def exact_visibility_of_frames(scene, landmarks_N3, frame_ids) -> np.ndarray | N
 
 def mesh_accuracy(mesh, gt_mesh) -> dict:
     """Distances (metres) from the vertices of a reconstructed mesh to the true surface: median, mean, 90 %."""
-    import open3d as o3d
-
-    from sldstar.visibility.mesh_visibility import MeshRaycaster
-
     gt = MeshRaycaster(gt_mesh)
     vertices = np.asarray(mesh.vertices, dtype=np.float32)
     d = gt.scene.compute_distance(o3d.core.Tensor(vertices)).numpy().astype(np.float64)

@@ -31,6 +31,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from tqdm import tqdm
 
 from sldstar.geometry import camera_center, inside_image, project, resized_size, scale_intrinsics
 from sldstar.visibility.depth_alignment import DepthDataError, DepthLoader, as_cameras, try_load_depth
@@ -147,8 +148,6 @@ def sfm_depth_visibility(sfm_vis, landmarks, K, R, t, width, height, load_depth_
     loaded = 0
     images = range(m)
     if progress:
-        from tqdm import tqdm
-
         images = tqdm(images, desc="sfm_depth visibility", unit="img")
     for j in images:
         depth = try_load_depth(load_depth_metric, j)

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
+from tqdm import tqdm
 
 from sldstar.geometry import scale_intrinsics
 from sldstar.io_utils import atomic_path
@@ -69,8 +70,6 @@ def fuse_tsdf(load_depth_metric: DepthLoader, K, R, t, width, height, frames: Se
     trunc_multiplier = sdf_trunc / voxel_size
     iterator = frames
     if progress:
-        from tqdm import tqdm
-
         iterator = tqdm(frames, desc="TSDF fusion", unit="img")
     fused = empty = 0
     for j in iterator:

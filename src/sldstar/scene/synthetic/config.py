@@ -7,6 +7,7 @@ Ranges are ``[low, high]`` lists; integer ranges are inclusive.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field, fields
 
 SFM_MODES = ("colmap", "oracle")
@@ -139,8 +140,6 @@ class SyntheticSceneConfig:
     @property
     def focal_px(self) -> float:
         """Single focal length f (fx = fy) in pixels giving the horizontal field of view ``hfov_deg``."""
-        import math
-
         return 0.5 * self.width / math.tan(math.radians(self.hfov_deg) / 2.0)
 
     @property

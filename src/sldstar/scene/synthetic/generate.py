@@ -34,6 +34,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm.auto import tqdm
 
 from sldstar.io_utils import atomic_write_bytes, atomic_write_text, config_hash
 from sldstar.scene.colmap import oracle_model, reconstruct_with_known_poses, write_model
@@ -202,8 +203,6 @@ class _Timer:
 
 
 def _progress(iterable, progress: bool, **kw):
-    from tqdm.auto import tqdm
-
     return tqdm(iterable, disable=not progress, **kw)
 
 

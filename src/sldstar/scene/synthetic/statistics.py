@@ -10,8 +10,10 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
+from sldstar.landmarks.selection import NotEnoughLandmarkCandidatesError, SelectionConfig, select_from_model
 from sldstar.scene.colmap import SfMModel
 from sldstar.scene.indoor6 import session_of
+from sldstar.visibility.mesh_visibility import MeshRaycaster, mesh_visibility
 
 #: Landmark-selection constants for a scene a few metres across: those of ``conf/scene/synthetic.yaml``
 #: (the official ones, ``utils/landmark_selection.py``, assume Indoor-6's thousands of images: track length > 25,
@@ -36,11 +38,7 @@ def scene_statistics(model: SfMModel, mesh: o3d.geometry.TriangleMesh, K: np.nda
     :data:`SCENE_SCALE_SELECTION`); if fewer candidates pass its filters than ``num_landmarks``, the
     landmark entry holds the error message instead of counts.
     """
-    from sldstar.landmarks.selection import NotEnoughLandmarkCandidatesError, SelectionConfig, select_from_model
-
     selection_cfg = selection_cfg or SelectionConfig(**SCENE_SCALE_SELECTION)
-    from sldstar.visibility.mesh_visibility import MeshRaycaster, mesh_visibility
-
     caster = MeshRaycaster(mesh)
     pts = o3d.core.Tensor(model.xyz.astype(np.float32))
     dist = caster.scene.compute_distance(pts).numpy()
