@@ -40,7 +40,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from sldstar.data.image_cache import load_resized_image, training_intrinsics
+from sldstar.data import image_cache  # called through the module: tests time a slowed-down decoder
 from sldstar.evaluation.metrics import detection_metrics, localization_metrics, pose_errors
 from sldstar.geometry import matrix_to_quat_wxyz, project
 from sldstar.io_utils import array_hash, atomic_path, atomic_write_text, config_hash, zip_problem
@@ -148,12 +148,12 @@ def _run_networks(ensemble, scene, frame_ids: np.ndarray, detection: dict, infer
     sync = torch.cuda.synchronize if ensemble.device.type == "cuda" else (lambda: None)
     for row, j in enumerate(tqdm(frame_ids, desc="localize: networks", disable=not progress)):
         frame = scene.frames[j]
-        K, size = training_intrinsics(frame, downsample)
+        K, size = image_cache.training_intrinsics(frame, downsample)
         if tuple(size) != tuple(ensemble.image_size):
             raise ValueError(f"{frame.name}: network input would be {size}, but the ensemble was trained at "
                              f"{tuple(ensemble.image_size)}; use the scene.image_downsample it was trained with")
         t_start = time.perf_counter()  # decoding and resizing count: the official images/s includes them
-        img = load_resized_image(scene.image_path(frame.name), (frame.width, frame.height), size)
+        img = image_cache.load_resized_image(scene.image_path(frame.name), (frame.width, frame.height), size)
         x = torch.from_numpy(img).permute(2, 0, 1)[None].float().div(255.0)
         sync()
         t0 = time.perf_counter()
