@@ -24,8 +24,10 @@ import torch
 
 from sldstar.localization import runtime as runtimes
 from sldstar.localization.detections import DetectionConfig, extract_detections
+from sldstar.models.lightning_module import load_detector
 
 INFERENCE_MODES = ("sequential", "batched")
+ENSEMBLE_POINTER = "ensemble_dir.txt"  # a run folder's pointer to its ensemble folder
 
 
 @dataclass
@@ -49,8 +51,6 @@ class Ensemble:
                  runtime: str = "torch", precision: str = "float32"):
         """``runners``: one callable per member (sldstar.localization.runtime.Runner) that runs its network with
         ``runtime`` at ``precision``; None runs the members themselves (eager PyTorch, float32)."""
-        from sldstar.models.lightning_module import LandmarkDetectorModule  # noqa: F401 (type)
-
         if not members:
             raise ValueError("an ensemble needs at least one member")
         runtimes.check_runtime(runtime, precision)
@@ -79,8 +79,6 @@ class Ensemble:
                  precision: str = "float32") -> Ensemble:
         """The members of an ensemble folder; with an exported ``runtime`` (or a precision other than float32) each
         member is exported on first use and run from its export (sldstar.localization.runtime)."""
-        from sldstar.models.lightning_module import load_detector
-
         ensemble_dir = Path(ensemble_dir)
         manifest_path = ensemble_dir / "ensemble.json"
         if not manifest_path.is_file():
@@ -162,3 +160,16 @@ class Ensemble:
             detected.append(det.detected.cpu())
         return EnsembleDetections(torch.cat(peaks, 1).numpy(), torch.cat(uvs, 1).numpy(),
                                   torch.cat(detected, 1).numpy(), self.landmark_ids)
+
+
+def find_ensemble_dir(run_dir) -> Path:
+    """Accept an ensemble folder or a run folder (a training run or a localize output, which record their ensemble
+    in ensemble_dir.txt)."""
+    run_dir = Path(run_dir)
+    if (run_dir / "ensemble.json").is_file():
+        return run_dir
+    pointer = run_dir / ENSEMBLE_POINTER
+    if pointer.is_file():
+        return Path(pointer.read_text().strip())
+    raise FileNotFoundError(f"{run_dir}: neither an ensemble folder (ensemble.json) nor a run folder "
+                            f"({ENSEMBLE_POINTER})")

@@ -292,7 +292,7 @@ def main(argv=None) -> None:
     p.add_argument("--precision", default="float32", choices=PRECISIONS)
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    from sldstar.pipelines.localize import find_ensemble_dir
+    from sldstar.localization.ensemble import find_ensemble_dir  # ensemble.py imports this module: a cycle
 
     check_runtime(a.runtime, a.precision)
     for path in export_ensemble(find_ensemble_dir(a.ensemble_dir), a.runtime, a.precision):

@@ -1,11 +1,11 @@
-"""timm feature backbones with a chosen output stride (spec section 5.1).
+"""timm feature backbones with a chosen output stride (official ``models/blocks.py`` ``_make_encoder``).
 
 ``build_backbone`` wraps ``timm.create_model(name, features_only=True, out_indices=(-1,))`` and returns a
 ``FeatureBackbone`` whose forward gives only the LAST feature map, (B, C, ceil(H/ds), ceil(W/ds)).
 
 Two ways to reach an output stride ``ds`` smaller than the network's native one (32 for CNNs):
 
-- ``"surgery"`` (the official SLD* way, spec 5.1): set the stride of the downsampling blocks to 1 and add NO
+- ``"surgery"`` (the official SLD* way, ``_make_encoder``): set the stride of the downsampling blocks to 1 and add NO
   dilation (the receptive field, counted in input pixels, shrinks). Like the official code it keeps the native
   strides up to 1/4 and removes the EARLIEST downsamplings after that point, keeping the later ones: for
   EfficientNet-Lite0 at ds = 8 the stride-8 stage (official ``layer2``) and the stride-16 stage (``layer3``) lose
@@ -42,6 +42,8 @@ from urllib.parse import urlparse
 
 import timm
 import torch
+from huggingface_hub import constants as hf_constants  # timm's own hub client (a timm dependency)
+from huggingface_hub import try_to_load_from_cache
 from torch import nn
 
 from sldstar.models.errors import ModelConfigError, PretrainedWeightsUnavailableError, UnknownBackboneError
@@ -56,8 +58,8 @@ STRIDE_MODES = ("surgery", "surgery_late", "dilation")
 # Hugging Face / torch hub cache), ``none`` a random initialisation.
 PRETRAINED_MODES = ("imagenet", "hub", "none")
 
-# The official SLD* code keeps the native strides of the network up to this reduction (its ``layer1``, spec 5.1)
-# and removes strides only after it.
+# The official SLD* code (``models/blocks.py`` ``_make_encoder``) keeps the native strides of the network up to this
+# reduction (its ``layer1``) and removes strides only after it.
 _OFFICIAL_PROTECTED_REDUCTION = 4
 
 # How long the reachability probe of the weights host may take before we call the host unreachable (seconds).
@@ -307,18 +309,13 @@ def _pretrained_overlay(name: str, pretrained_file: str | os.PathLike | None) ->
 def _cached_weights(cfg) -> str | None:
     """A local copy of the weights of a timm pretrained cfg, or None: the HF hub cache, then torch hub's."""
     if cfg.hf_hub_id:
-        try:
-            from huggingface_hub import try_to_load_from_cache
-        except ImportError:  # timm then uses the url
-            try_to_load_from_cache = None
-        if try_to_load_from_cache is not None:
-            repo_id, _, revision = cfg.hf_hub_id.partition("@")
-            # timm prefers safetensors, then the torch pickle (timm.models._hub.load_state_dict_from_hf).
-            names = [cfg.hf_hub_filename] if cfg.hf_hub_filename else ["model.safetensors", "pytorch_model.bin"]
-            for filename in names:
-                found = try_to_load_from_cache(repo_id, filename, revision=revision or None)
-                if isinstance(found, str) and os.path.isfile(found):
-                    return found
+        repo_id, _, revision = cfg.hf_hub_id.partition("@")
+        # timm prefers safetensors, then the torch pickle (timm.models._hub.load_state_dict_from_hf).
+        names = [cfg.hf_hub_filename] if cfg.hf_hub_filename else ["model.safetensors", "pytorch_model.bin"]
+        for filename in names:
+            found = try_to_load_from_cache(repo_id, filename, revision=revision or None)
+            if isinstance(found, str) and os.path.isfile(found):
+                return found
     if cfg.url:
         candidate = Path(torch.hub.get_dir()) / "checkpoints" / os.path.basename(urlparse(cfg.url).path)
         if candidate.is_file():
@@ -330,19 +327,11 @@ def _hub_offline() -> bool:
     flag = os.environ.get("HF_HUB_OFFLINE", "") or os.environ.get("TRANSFORMERS_OFFLINE", "")
     if flag.strip().upper() in {"1", "ON", "YES", "TRUE"}:
         return True
-    try:
-        from huggingface_hub import constants
-    except ImportError:
-        return False
-    return bool(constants.HF_HUB_OFFLINE)
+    return bool(hf_constants.HF_HUB_OFFLINE)
 
 
 def _hub_endpoint() -> str:
-    try:
-        from huggingface_hub import constants
-    except ImportError:
-        return os.environ.get("HF_ENDPOINT", "https://huggingface.co")
-    return constants.ENDPOINT
+    return hf_constants.ENDPOINT
 
 
 def _proxy_configured() -> bool:

@@ -3,10 +3,11 @@
 Both are plain ``nn.Module``s built from plain hyper-parameters, so that ``build_detector(**model.config)``
 rebuilds the same network (a LightningModule saves ``config`` as its hparams). Input: images (B, 3, H, W), float
 RGB in [0, 1]. Output: raw heatmaps (B, L, ceil(H / s), ceil(W / s)) with ``s = model.output_stride``; heatmap
-pixel (i, j) is the input pixel (s * j, s * i) as the official code maps it (spec 7, step 5).
+pixel (i, j) is the input pixel (s * j, s * i) as the official code maps it (``inference.py``
+``inference``).
 
-- ``SLDStar`` (spec 5): EfficientNet-Lite0, stride surgery to 1/8 (320 ch), 4 x 80 dilated branches, a 1x1
-  conv to L maps, no upsampling. 2,958,848 + 922,560 + 321 L parameters (3,921,533 for L = 125).
+- ``SLDStar`` (official ``EfficientNetSLD``): EfficientNet-Lite0, stride surgery to 1/8 (320 ch), 4 x 80 dilated
+  branches, a 1x1 conv to L maps, no upsampling. 2,958,848 + 922,560 + 321 L parameters (3,921,533 for L = 125).
   ``SLDPublic`` (architecture ``sld_public``) is that network at 4x output stride: the public EfficientNet "SLD"
   of the official repository's branch main (the paper's Table 4 row "SLD (public, 300)").
 - ``SLD`` (paper sec. 3): ResNet-18 features at 1/4 with 512 channels, 4 x 128 dilated branches, a 1x1 conv to
@@ -85,19 +86,33 @@ def _check_images(images: torch.Tensor) -> None:
 
 
 class _Detector(nn.Module):
-    """Shared bookkeeping: the constructor arguments as a plain, YAML-friendly ``config`` dict."""
+    """What both detectors share: the common constructor arguments checked, every argument remembered as a plain,
+    YAML-friendly ``config`` dict, the backbone and the input normalisation built.
+
+    A subclass's ``__init__`` names all its arguments (``build_detector`` reads that signature), passes them here
+    (its own ones in ``own``, already validated) and then builds its head on ``self.backbone``.
+    """
 
     architecture: str = ""
 
-    def _remember_config(self, arguments: Mapping) -> None:
-        config = {"architecture": self.architecture}
-        for key, value in arguments.items():
-            if isinstance(value, tuple):
-                value = list(value)  # lists survive YAML hparams files, tuples become !!python/tuple
-            elif isinstance(value, os.PathLike):
-                value = os.fspath(value)
-            config[key] = value
-        self._config = config
+    def __init__(self, *, num_landmarks: int, backbone: str, output_stride: int, dilations: Sequence[int],
+                 pretrained: str | bool, stride_mode: str, normalize_input: str, pretrained_file: str | None,
+                 output_activation: str, own: Mapping):
+        super().__init__()
+        self.num_landmarks = _positive_int(num_landmarks, "num_landmarks")
+        self.dilations = as_dilations(dilations)
+        self.output_activation = check_output_activation(output_activation)
+        arguments = dict(
+            num_landmarks=num_landmarks, backbone=backbone, output_stride=output_stride, dilations=self.dilations,
+            pretrained=pretrained_mode(pretrained, pretrained_file), stride_mode=stride_mode,
+            normalize_input=normalize_input, pretrained_file=pretrained_file, output_activation=output_activation,
+        )  # fmt: skip
+        self._config = _plain_config(self.architecture, {**arguments, **own})
+        self.backbone: FeatureBackbone = build_backbone(
+            backbone, pretrained=pretrained, output_stride=output_stride, stride_mode=stride_mode,
+            pretrained_file=pretrained_file,
+        )  # fmt: skip
+        self.normalize = InputNormalization(normalize_input, self.backbone.pretrained_cfg)
 
     @property
     def config(self) -> dict:
@@ -105,8 +120,20 @@ class _Detector(nn.Module):
         return dict(self._config)
 
 
+def _plain_config(architecture: str, arguments: Mapping) -> dict:
+    config = {"architecture": architecture}
+    for key, value in arguments.items():
+        if isinstance(value, tuple):
+            value = list(value)  # lists survive YAML hparams files, tuples become !!python/tuple
+        elif isinstance(value, os.PathLike):
+            value = os.fspath(value)
+        config[key] = value
+    return config
+
+
 class SLDStar(_Detector):
-    """SLD* (spec 5): backbone features at 1/8 -> DilatedHead -> 1x1 conv -> L raw heatmaps, no upsampling.
+    """SLD* (official ``EfficientNetSLD``): backbone features at 1/8 -> DilatedHead -> 1x1 conv -> L raw heatmaps,
+    no upsampling.
 
     ``output_activation="sigmoid"`` puts a sigmoid after the 1x1 conv (for ``optim.loss=focal``; not official).
 
@@ -131,25 +158,13 @@ class SLDStar(_Detector):
         pretrained_file: str | None = None,
         output_activation: str = "none",
     ):
-        super().__init__()
-        self.num_landmarks = _positive_int(num_landmarks, "num_landmarks")
-        dilations = as_dilations(dilations)
-        output_stride = self.heatmap_stride(output_stride)
-        self._remember_config(
-            dict(
-                num_landmarks=num_landmarks, backbone=backbone, output_stride=output_stride,
-                branch_channels=branch_channels, dilations=dilations,
-                pretrained=pretrained_mode(pretrained, pretrained_file), stride_mode=stride_mode,
-                normalize_input=normalize_input, pretrained_file=pretrained_file,
-                output_activation=output_activation,
-            )
+        super().__init__(
+            num_landmarks=num_landmarks, backbone=backbone, output_stride=self.heatmap_stride(output_stride),
+            dilations=dilations, pretrained=pretrained, stride_mode=stride_mode, normalize_input=normalize_input,
+            pretrained_file=pretrained_file, output_activation=output_activation,
+            own={"branch_channels": branch_channels},
         )  # fmt: skip
-        self.backbone: FeatureBackbone = build_backbone(
-            backbone, pretrained=pretrained, output_stride=output_stride, stride_mode=stride_mode,
-            pretrained_file=pretrained_file,
-        )  # fmt: skip
-        self.normalize = InputNormalization(normalize_input, self.backbone.pretrained_cfg)
-        self.head = DilatedHead(self.backbone.out_channels, branch_channels, dilations)
+        self.head = DilatedHead(self.backbone.out_channels, branch_channels, self.dilations)
         self.output = HeatmapOutput(self.head.out_channels, self.num_landmarks, output_activation)
         self.output_stride = self.heatmap_stride(self.backbone.output_stride)
 
@@ -220,7 +235,7 @@ class SLDStarShared(SLDStar):
 
 
 class SLD(_Detector):
-    """The SLD baseline (paper sec. 3, spec 11): features at 1/4 -> dilated head -> 1x1 conv -> low-res
+    """The SLD baseline (paper sec. 3, docs/official_code.md §6): features at 1/4 -> dilated head -> 1x1 conv -> low-res
     heatmaps at 1/4 -> learned x2 upsampling (UpsamplingHead) -> heatmaps at 1/2.
 
     ``output_stride`` (the constructor argument) is the stride of the BACKBONE features (4); the attribute
@@ -253,26 +268,14 @@ class SLD(_Detector):
         pretrained_file: str | None = None,
         output_activation: str = "none",
     ):
-        super().__init__()
-        self.num_landmarks = _positive_int(num_landmarks, "num_landmarks")
         feature_channels = _positive_int(feature_channels, "feature_channels")
-        dilations = as_dilations(dilations)
-        check_output_activation(output_activation)
-        self._remember_config(
-            dict(
-                num_landmarks=num_landmarks, backbone=backbone, output_stride=output_stride,
-                feature_channels=feature_channels, branch_channels=branch_channels, dilations=dilations,
-                upsample=bool(upsample), upsample_channels=upsample_channels,
-                pretrained=pretrained_mode(pretrained, pretrained_file), stride_mode=stride_mode,
-                normalize_input=normalize_input, pretrained_file=pretrained_file,
-                output_activation=output_activation,
-            )
+        super().__init__(
+            num_landmarks=num_landmarks, backbone=backbone, output_stride=output_stride, dilations=dilations,
+            pretrained=pretrained, stride_mode=stride_mode, normalize_input=normalize_input,
+            pretrained_file=pretrained_file, output_activation=output_activation,
+            own={"feature_channels": feature_channels, "branch_channels": branch_channels,
+                 "upsample": bool(upsample), "upsample_channels": upsample_channels},
         )  # fmt: skip
-        self.backbone: FeatureBackbone = build_backbone(
-            backbone, pretrained=pretrained, output_stride=output_stride, stride_mode=stride_mode,
-            pretrained_file=pretrained_file,
-        )  # fmt: skip
-        self.normalize = InputNormalization(normalize_input, self.backbone.pretrained_cfg)
         if self.backbone.out_channels == feature_channels:
             self.adapter = nn.Identity()
         else:
@@ -281,7 +284,7 @@ class SLD(_Detector):
                 nn.BatchNorm2d(feature_channels),
                 nn.ReLU(inplace=True),
             )
-        self.head = DilatedHead(feature_channels, branch_channels, dilations)
+        self.head = DilatedHead(feature_channels, branch_channels, self.dilations)
         self.low_res_output = HeatmapOutput(self.head.out_channels, self.num_landmarks)
         self.upsampling = (
             UpsamplingHead(self.head.out_channels, self.num_landmarks, upsample_channels) if upsample else None
@@ -292,7 +295,6 @@ class SLD(_Detector):
         self.output_stride = self.heatmap_stride(self.feature_stride, upsample)
         # With a sigmoid output each returned map gets a per-landmark bias starting at the prior (the official
         # upsampling conv has no bias of its own); the upsampler still reads the raw low-resolution maps.
-        self.output_activation = output_activation
         if output_activation == "sigmoid":
             self.output_bias = nn.Parameter(torch.full((self.num_landmarks, 1, 1), SIGMOID_PRIOR_LOGIT))
 
@@ -364,8 +366,9 @@ def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
 # ----------------------------------------------------------------------------------------------------------------
 # released checkpoints of the official code
 
-# Official EfficientNetSLD key prefix -> SLDStar key prefix (spec 5.1 table and 5.2 key list). The official
-# backbone is geffnet tf_efficientnet_lite0 cut into layer1..4; ``layer1.2`` is its parameter-free ReLU6.
+# Official EfficientNetSLD key prefix -> SLDStar key prefix. The official backbone is geffnet tf_efficientnet_lite0
+# cut into layer1..4 (``models/blocks.py`` ``_make_efficientnet_backbone``); ``layer1.2`` is its parameter-free
+# ReLU6.
 _OFFICIAL_PREFIXES = (
     ("pretrained.layer1.0.", "backbone.body.conv_stem."),
     ("pretrained.layer1.1.", "backbone.body.bn1."),
@@ -383,7 +386,7 @@ _OFFICIAL_ASPP = re.compile(r"^aspp\.0\.aspp_d(\d+)\.(.*)$")
 
 def convert_official_state_dict(state_dict: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """Rename the keys of an official ``EfficientNetSLD`` state_dict (e.g. a released ``model-best_median.ckpt``)
-    to those of ``SLDStar(backbone="tf_efficientnet_lite0", dilations=(1, 2, 3, 4))`` (spec 5.2).
+    to those of ``SLDStar(backbone="tf_efficientnet_lite0", dilations=(1, 2, 3, 4))``.
 
     The official head's ``aspp_d<k>`` is the branch of the k-th dilation. A ``module.`` prefix (DataParallel) is
     dropped. Keys of the unused resolution-2 head (``heatmap_*_res2``, only saved when ds = 2) or any other

@@ -39,35 +39,35 @@ from pathlib import Path
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
 
+from sldstar.data import image_cache  # called through the module: tests time a slowed-down decoder
+from sldstar.evaluation.metrics import detection_metrics, localization_metrics, pose_errors
+from sldstar.geometry import matrix_to_quat_wxyz, project
 from sldstar.io_utils import array_hash, atomic_path, atomic_write_text, config_hash, zip_problem
+from sldstar.localization.detections import detection_weights
+from sldstar.localization.ensemble import ENSEMBLE_POINTER, Ensemble, find_ensemble_dir
 from sldstar.localization.settings import DETECTION_KEYS, TOP_KEYS, EvaluationSettings, resolve_settings
+from sldstar.localization.solver import solve_pose
 from sldstar.pipelines.artifacts import DIGESTS_FILE, FileDigests, plain_config
 from sldstar.pipelines.members import checkpoint_digest
-from sldstar.pipelines.tracking import hydra_run_dir, make_logger
+from sldstar.pipelines.tracking import finish_logger, hydra_run_dir, log_job_overrides, make_logger
 from sldstar.pipelines.validate import validate_config
+from sldstar.scene.colmap import write_posed_images
+from sldstar.scene.indoor6 import Indoor6Scene
+from sldstar.visibility.quality import exact_visibility_of_frames
 
 log = logging.getLogger(__name__)
 
 POSES_HEADER = ("# image_name success rot_err_deg trans_err_m num_detections num_inliers "
                 "qw qx qy qz tx ty tz  (estimated cam_from_world; NaN on failure)")
 COLMAP_DIR = "poses_colmap"  # the estimated poses as a COLMAP text model
-ENSEMBLE_POINTER = "ensemble_dir.txt"  # a run folder's pointer to its ensemble folder
 
 
 def resolve_device(device: str) -> str:
     if device == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
     return device
-
-
-def _rotmat_to_quat(R):
-    from scipy.spatial.transform import Rotation
-
-    if not np.all(np.isfinite(R)):
-        return np.full(4, np.nan)
-    x, y, z, w = Rotation.from_matrix(R).as_quat()
-    return np.array([w, x, y, z])
 
 
 RETIME_IMAGES = 8  # images re-timed when the detections come from the cache
@@ -144,10 +144,6 @@ def _run_networks(ensemble, scene, frame_ids: np.ndarray, detection: dict, infer
                   progress: bool) -> dict:
     """Decode each frame, run the ensemble and the heatmap detection on it, timing each step (the arrays of
     predict)."""
-    from tqdm import tqdm
-
-    from sldstar.data.image_cache import load_resized_image, training_intrinsics
-
     n, N = len(frame_ids), len(ensemble.landmark_ids)
     out = {"peak": np.zeros((n, N), np.float32), "uv": np.zeros((n, N, 2), np.float32),
            "detected": np.zeros((n, N), bool), "K": np.zeros((n, 3, 3)), "time_decode": np.zeros(n),
@@ -155,12 +151,12 @@ def _run_networks(ensemble, scene, frame_ids: np.ndarray, detection: dict, infer
     sync = torch.cuda.synchronize if ensemble.device.type == "cuda" else (lambda: None)
     for row, j in enumerate(tqdm(frame_ids, desc="localize: networks", disable=not progress)):
         frame = scene.frames[j]
-        K, size = training_intrinsics(frame, downsample)
+        K, size = image_cache.training_intrinsics(frame, downsample)
         if tuple(size) != tuple(ensemble.image_size):
             raise ValueError(f"{frame.name}: network input would be {size}, but the ensemble was trained at "
                              f"{tuple(ensemble.image_size)}; use the scene.image_downsample it was trained with")
         t_start = time.perf_counter()  # decoding and resizing count: the official images/s includes them
-        img = load_resized_image(scene.image_path(frame.name), (frame.width, frame.height), size)
+        img = image_cache.load_resized_image(scene.image_path(frame.name), (frame.width, frame.height), size)
         x = torch.from_numpy(img).permute(2, 0, 1)[None].float().div(255.0)
         sync()
         t0 = time.perf_counter()
@@ -188,14 +184,6 @@ def evaluate_ensemble(run_dir, settings: EvaluationSettings | dict | None = None
     ``runtime`` / ``precision``: who runs the networks (sldstar.localization.runtime; exported runtimes run on the
     CPU), an execution choice like ``device``, not a setting of the run.
     """
-    from sldstar.evaluation.metrics import detection_metrics, localization_metrics, pose_errors
-    from sldstar.geometry import project
-    from sldstar.localization.detections import detection_weights
-    from sldstar.localization.ensemble import Ensemble
-    from sldstar.localization.solver import solve_pose
-    from sldstar.scene.indoor6 import Indoor6Scene
-    from sldstar.visibility.quality import exact_visibility_of_frames
-
     ensemble_dir = find_ensemble_dir(run_dir)
     out_dir = Path(out_dir or ensemble_dir)
     if not isinstance(settings, EvaluationSettings):
@@ -280,7 +268,7 @@ def evaluate_ensemble(run_dir, settings: EvaluationSettings | dict | None = None
         atomic_write_text(out_dir / ENSEMBLE_POINTER, f"{ensemble_dir}\n")
     lines = [POSES_HEADER]
     for row, j in enumerate(frame_ids):
-        q, tt = _rotmat_to_quat(R_est[row]), t_est[row]
+        q, tt = matrix_to_quat_wxyz(R_est[row]), t_est[row]
         lines.append(f"{scene.image_names[j]} {int(success[row])} {rot_err[row]:.4f} {trans_err[row]:.4f} "
                      f"{num_det[row]} {num_inl[row]} " + " ".join(f"{v:.8f}" for v in (*q, *tt)))
     atomic_write_text(out_dir / "poses.txt", "\n".join(lines) + "\n")
@@ -314,8 +302,6 @@ def _detection_table(names, uv, uv_gt, on_visible, truly_visible_Nn) -> str:
 def write_colmap_poses(model_dir: Path, scene, frame_ids: np.ndarray, R: np.ndarray, t: np.ndarray) -> None:
     """The estimated poses (cam_from_world) of ``frame_ids`` as a COLMAP text model with the images' own
     intrinsics, named as the scene's image files (so COLMAP's GUI shows them with ``<scene>/images``)."""
-    from sldstar.scene.colmap import write_posed_images
-
     frames = [scene.frames[j] for j in frame_ids]
     write_posed_images(model_dir, [f.name for f in frames], np.array([f.K for f in frames]).reshape(-1, 3, 3),
                        np.array([f.width for f in frames], int), np.array([f.height for f in frames], int),
@@ -323,7 +309,7 @@ def write_colmap_poses(model_dir: Path, scene, frame_ids: np.ndarray, R: np.ndar
 
 
 def metrics_table(scene_name: str, m: dict) -> str:
-    """The official console table (spec 7, 'Outputs'), plus timing."""
+    """The official console table (official ``main.py --action test``), plus timing."""
     head = ("| scene | median trans (cm) | median rot (deg) | 1cm1deg | 2cm2deg | 5cm5deg | 10cm10deg | 5deg | "
             "median px err | median ang err (deg) | detections/img | time/img (s) |")
     sep = "|" + "---|" * 12
@@ -334,19 +320,6 @@ def metrics_table(scene_name: str, m: dict) -> str:
            f"{m.get('median_angular_err_deg', nan):.4g} | {m.get('detections_per_image', nan):.1f} | "
            f"{m['time_per_image_s']:.3f} |")
     return "\n".join([head, sep, row])
-
-
-def find_ensemble_dir(run_dir) -> Path:
-    """Accept an ensemble folder or a run folder (a training run or a localize output, which record their ensemble
-    in ensemble_dir.txt)."""
-    run_dir = Path(run_dir)
-    if (run_dir / "ensemble.json").is_file():
-        return run_dir
-    pointer = run_dir / ENSEMBLE_POINTER
-    if pointer.is_file():
-        return Path(pointer.read_text().strip())
-    raise FileNotFoundError(f"{run_dir}: neither an ensemble folder (ensemble.json) nor a run folder "
-                            f"({ENSEMBLE_POINTER})")
 
 
 def requested_settings(cfg: DictConfig) -> dict:
@@ -364,8 +337,10 @@ def run(cfg: DictConfig) -> float:
     run_dir = Path(hydra_run_dir())
     logger = make_logger(cfg, run_dir, group=ensemble_dir.name, name=f"{ensemble_dir.name}-localize",
                          job_type="localize")
+    log_job_overrides(logger)
     metrics = evaluate_ensemble(cfg.run_dir, settings, out_dir=run_dir, device=cfg.device, logger=logger or None,
                                 runtime=cfg.runtime, precision=cfg.inference_precision)
     if logger:
         logger.finalize("success")
+        finish_logger(logger)
     return metrics["recall_5cm_5deg"]

@@ -39,7 +39,7 @@ from sldstar.visibility.mesh_visibility import MeshVisibilityConfig
 
 SCENE_KINDS = ("synthetic", "indoor6", "imported")
 LABEL_SOURCES = ("mesh", "sfm", "sfm_depth", "file")  # visibility.source (file: visibility=release)
-LOGGER_KINDS = ("wandb", "csv", "none")
+LOGGER_KINDS = ("csv", "tensorboard", "mlflow", "wandb", "none")  # sldstar.pipelines.tracking.make_logger
 WANDB_MODES = ("auto", "online", "offline", "disabled")
 LOSS_REDUCTIONS = ("sum", "mean")
 # set by the training code itself (train.fit_member), not by the trainer group
@@ -271,6 +271,7 @@ def _prepare(c: _Checker, prep) -> None:
 
 
 def _backbone(c: _Checker, backbone) -> None:
+    # torch / Lightning / timm: imported inside the check (see the note at the top)
     import timm
 
     from sldstar.models.backbones import PRETRAINED_MODES, STRIDE_MODES
@@ -284,6 +285,7 @@ def _backbone(c: _Checker, backbone) -> None:
 
 
 def _model(c: _Checker, model) -> None:
+    # torch / Lightning / timm: imported inside the check (see the note at the top)
     from sldstar.models.detectors import DETECTORS, NORMALIZE_MODES
     from sldstar.models.heads import OUTPUT_ACTIVATIONS
 
@@ -305,6 +307,7 @@ def _model(c: _Checker, model) -> None:
 
 
 def _ensemble(c: _Checker, ens, scene, vis) -> None:
+    # torch / Lightning / timm: imported inside the check (see the note at the top)
     from sldstar.localization.ensemble import INFERENCE_MODES
     from sldstar.localization.runtime import PRECISIONS, RUNTIMES, SUPPORTED
 
@@ -338,6 +341,7 @@ def _data(c: _Checker, data, model) -> None:
     focal = data.get("focal_range")
     if list_of(number(0, lo_open=True), 2)(focal) is None and not focal[0] <= focal[1]:
         c.add("data.focal_range", focal, "[low, high] with low <= high")
+    # torch / Lightning / timm: imported inside the check (see the note at the top)
     from sldstar.models.detectors import DETECTORS, heatmap_stride
 
     patch = data.get("patch_size")
@@ -353,6 +357,7 @@ def _data(c: _Checker, data, model) -> None:
 
 
 def _optim(c: _Checker, optim, model) -> None:
+    # torch / Lightning / timm: imported inside the check (see the note at the top)
     from sldstar.models.lightning_module import DEFAULT_OPTIM, LOSSES, SIGMOID_LOSSES
 
     optim = c.table("optim", optim, {
@@ -368,6 +373,7 @@ def _optim(c: _Checker, optim, model) -> None:
 
 
 def _precision_values() -> tuple:
+    # torch / Lightning / timm: imported inside the check (see the note at the top)
     from sldstar.models.precision import AUTO
 
     try:  # Lightning's accepted values (a private Literal; if it moves, Lightning checks them itself)
@@ -382,6 +388,7 @@ def _precision_values() -> tuple:
 
 
 def _trainer(c: _Checker, trainer) -> None:
+    # torch / Lightning / timm: imported inside the check (see the note at the top)
     import lightning as L
 
     from sldstar.pipelines.members import guard_raised
@@ -415,10 +422,12 @@ def _trainer(c: _Checker, trainer) -> None:
 
 def _logger(c: _Checker, logger) -> None:
     c.table("logger", logger, {"kind": choice(LOGGER_KINDS), "project": text(), "mode": choice(WANDB_MODES),
-                               "save_dir": optional(text())}, required=("kind",))
+                               "save_dir": optional(text()), "experiment": optional(text()),
+                               "tracking_uri": optional(text())}, required=("kind",))
 
 
 def _solver(c: _Checker, solver) -> None:
+    # torch / Lightning / timm: imported inside the check (see the note at the top)
     from sldstar.localization.detections import DETECTION_METHODS
     from sldstar.localization.solver import SolverConfig
 
@@ -448,6 +457,7 @@ def _top_level(task: str) -> dict[str, Check]:
     if task == "prepare":
         return seed
     if task == "localize":
+        # torch / Lightning / timm: imported inside the check (see the note at the top)
         from sldstar.localization.ensemble import INFERENCE_MODES
         from sldstar.localization.runtime import PRECISIONS, RUNTIMES
 

@@ -2,7 +2,7 @@
 
 Reported (and checked by the issue): the number of SfM points, their mean track length, their distance to
 the exact mesh, and how many of them, and of a landmark selection of ``num_landmarks`` points (the project's
-greedy selection, spec section 2.1), the exact mesh says are visible in each test image.
+greedy selection, official ``utils/landmark_selection.py``), the exact mesh says are visible in each test image.
 """
 
 from __future__ import annotations
@@ -10,11 +10,14 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
+from sldstar.landmarks.selection import NotEnoughLandmarkCandidatesError, SelectionConfig, select_from_model
 from sldstar.scene.colmap import SfMModel
 from sldstar.scene.indoor6 import session_of
+from sldstar.visibility.mesh_visibility import MeshRaycaster, mesh_visibility
 
 #: Landmark-selection constants for a scene a few metres across: those of ``conf/scene/synthetic.yaml``
-#: (the official ones, spec 2.1, assume Indoor-6's thousands of images: track length > 25, radius 5 m).
+#: (the official ones, ``utils/landmark_selection.py``, assume Indoor-6's thousands of images: track length > 25,
+#: radius 5 m).
 SCENE_SCALE_SELECTION = {"min_track_length": 6, "max_depth_mean": 6.0, "min_angular_span": 0.15,
                          "initial_radius": 1.0}
 
@@ -35,11 +38,7 @@ def scene_statistics(model: SfMModel, mesh: o3d.geometry.TriangleMesh, K: np.nda
     :data:`SCENE_SCALE_SELECTION`); if fewer candidates pass its filters than ``num_landmarks``, the
     landmark entry holds the error message instead of counts.
     """
-    from sldstar.landmarks.selection import NotEnoughLandmarkCandidatesError, SelectionConfig, select_from_model
-
     selection_cfg = selection_cfg or SelectionConfig(**SCENE_SCALE_SELECTION)
-    from sldstar.visibility.mesh_visibility import MeshRaycaster, mesh_visibility
-
     caster = MeshRaycaster(mesh)
     pts = o3d.core.Tensor(model.xyz.astype(np.float32))
     dist = caster.scene.compute_distance(pts).numpy()
