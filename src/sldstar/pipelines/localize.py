@@ -273,17 +273,11 @@ def evaluate_ensemble(run_dir, settings: EvaluationSettings | dict | None = None
         "predictions_cached": bool(pred["cached"]),
         "max_images": settings.max_images, "solver": settings.solver_group(), "ensemble_dir": str(ensemble_dir),
     })
-    out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out_dir / "metrics.json", json.dumps(metrics, indent=1, default=float))
+    write_evaluation(out_dir, metrics, [scene.image_names[j] for j in frame_ids], success, rot_err, trans_err,
+                     num_det, num_inl, R_est, t_est)
     settings.write(out_dir)
     if out_dir.resolve() != ensemble_dir.resolve():
         atomic_write_text(out_dir / ENSEMBLE_POINTER, f"{ensemble_dir}\n")
-    lines = [POSES_HEADER]
-    for row, j in enumerate(frame_ids):
-        q, tt = _rotmat_to_quat(R_est[row]), t_est[row]
-        lines.append(f"{scene.image_names[j]} {int(success[row])} {rot_err[row]:.4f} {trans_err[row]:.4f} "
-                     f"{num_det[row]} {num_inl[row]} " + " ".join(f"{v:.8f}" for v in (*q, *tt)))
-    atomic_write_text(out_dir / "poses.txt", "\n".join(lines) + "\n")
     if truly_visible is not None:
         atomic_write_text(out_dir / "detections.txt", _detection_table(
             [scene.image_names[j] for j in frame_ids], det_uv, det_gt_uv, det_visible, truly_visible))
@@ -320,6 +314,23 @@ def write_colmap_poses(model_dir: Path, scene, frame_ids: np.ndarray, R: np.ndar
     write_posed_images(model_dir, [f.name for f in frames], np.array([f.K for f in frames]).reshape(-1, 3, 3),
                        np.array([f.width for f in frames], int), np.array([f.height for f in frames], int),
                        np.asarray(R).reshape(-1, 3, 3), np.asarray(t).reshape(-1, 3))
+
+
+def write_evaluation(out_dir, metrics: dict, image_names: list[str], success, rot_err, trans_err, num_detections,
+                     num_inliers, R_est, t_est) -> None:
+    """``metrics.json`` and ``poses.txt`` of an evaluation (any localizer: the columns are in POSES_HEADER).
+
+    Per image (n,): success, rot_err (deg), trans_err (m), num_detections (2D-3D correspondences given to the
+    solver), num_inliers, R_est (n, 3, 3), t_est (n, 3) estimated cam_from_world (NaN on failure)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out_dir / "metrics.json", json.dumps(metrics, indent=1, default=float))
+    lines = [POSES_HEADER]
+    for row, name in enumerate(image_names):
+        q, tt = _rotmat_to_quat(R_est[row]), t_est[row]
+        lines.append(f"{name} {int(success[row])} {rot_err[row]:.4f} {trans_err[row]:.4f} "
+                     f"{num_detections[row]} {num_inliers[row]} " + " ".join(f"{v:.8f}" for v in (*q, *tt)))
+    atomic_write_text(out_dir / "poses.txt", "\n".join(lines) + "\n")
 
 
 def metrics_table(scene_name: str, m: dict) -> str:

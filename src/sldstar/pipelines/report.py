@@ -2,7 +2,8 @@
 
 For every sweep folder (``multirun/<task>/<time>/``) it reads ``multirun.yaml`` (what the sweep asked for), expands
 the swept overrides into the expected job list, and matches each expected job to its folder's ``metrics.json``.
-Jobs without metrics are listed as missing or failed, never dropped.
+Jobs without metrics are listed as missing or failed, never dropped. A single run's folder (``outputs/<task>/<time>``,
+with ``.hydra/`` and ``metrics.json``) is one job.
 
 Outputs (in ``--out``, default ``<first sweep>/report``):
 - ``jobs.md`` / ``jobs.csv``: one row per job: swept values, recall at 5 cm/5 deg and 10 cm/10 deg, median errors,
@@ -11,6 +12,9 @@ Outputs (in ``--out``, default ``<first sweep>/report``):
   members trainer.max_time stopped early (marked †);
 - ``recall_by_scene.md`` / ``.csv``: recall at 5 cm/5 deg per scene and the average (the paper's table shape), when
   the sweeps cover several scenes (or one: then it is one column plus the average);
+- ``methods.md`` / ``.csv`` (paper Table 4): one row per job with its method (SLD* for the trained ensembles, the
+  ``method`` of other localizers' metrics.json, e.g. ``sift_baseline`` from ``src/baseline.py``) and scene: recall
+  at 5 cm/5 deg, median errors, time per image and map size (``map_size_mb``, or the ensemble's fp32 weights);
 - ``accuracy_vs_speed.png`` (paper Fig. 5), ``recall_vs_landmarks.png`` (capacity sweeps),
   ``label_quality.png`` (precision / recall per visibility source, from the scenes' label-quality reports).
 """
@@ -99,12 +103,28 @@ def _resolved(cfg_file: Path) -> dict:
         return OmegaConf.to_container(cfg, resolve=False)
 
 
+def _load_job(job: Job) -> Job:
+    """Fill in a job's metrics and resolved config from its folder."""
+    folder = job.folder
+    if (folder / "metrics.json").is_file():
+        job.metrics = _with_training_record(json.loads((folder / "metrics.json").read_text()))
+    cfg_file = folder / ".hydra" / "config.yaml"
+    if cfg_file.is_file():
+        job.config = _resolved(cfg_file)
+    return job
+
+
 def collect(sweeps: list[Path]) -> list[Job]:
     jobs: list[Job] = []
     for sweep in sweeps:
         sweep = Path(sweep)
+        if not (sweep / "multirun.yaml").is_file() and (sweep / ".hydra" / "overrides.yaml").is_file():
+            overrides = yaml.safe_load((sweep / ".hydra" / "overrides.yaml").read_text()) or []
+            jobs.append(_load_job(Job(sweep, tuple(overrides), sweep)))  # a single run
+            continue
         if not (sweep / "multirun.yaml").is_file():
-            raise FileNotFoundError(f"{sweep}: not a Hydra sweep folder (no multirun.yaml)")
+            raise FileNotFoundError(f"{sweep}: neither a Hydra sweep folder (multirun.yaml) nor a run folder "
+                                    "(.hydra/overrides.yaml)")
         found = {}
         for folder in sorted(p for p in sweep.iterdir() if (p / ".hydra" / "overrides.yaml").is_file()):
             ovs = yaml.safe_load((folder / ".hydra" / "overrides.yaml").read_text()) or []
@@ -112,13 +132,7 @@ def collect(sweeps: list[Path]) -> list[Job]:
         for expected in expected_jobs(sweep):
             folder = next((f for ovs, f in found.items() if set(expected) <= ovs), None)
             job = Job(sweep, expected, folder)
-            if folder is not None:
-                if (folder / "metrics.json").is_file():
-                    job.metrics = _with_training_record(json.loads((folder / "metrics.json").read_text()))
-                cfg_file = folder / ".hydra" / "config.yaml"
-                if cfg_file.is_file():
-                    job.config = _resolved(cfg_file)
-            jobs.append(job)
+            jobs.append(_load_job(job) if folder is not None else job)
     return jobs
 
 
@@ -172,6 +186,42 @@ def _cell(job: Job, key: str, scale: float) -> str:
     mark = "*" if key == "peak_memory_mb" and _memory_from_earlier_work(job) else ""
     mark += "†" if key == "recall_5cm_5deg" and _stopped_by_guard(job) else ""
     return _fmt((job.metrics or {}).get(key), scale) + mark
+
+
+#: The trained ensembles' metrics.json has no ``method``: they are this method.
+ENSEMBLE_METHOD = "SLD*"
+METHOD_COLUMNS = [("recall_5cm_5deg", "5cm/5° (%)", 100.0), ("median_trans_err_cm", "med. trans (cm)", 1.0),
+                  ("median_rot_err_deg", "med. rot (°)", 1.0), ("time_per_image_s", "time/img (s)", 1.0),
+                  ("size_mb", "map size (MB)", 1.0)]
+
+
+def method_of(job: Job) -> str:
+    return (job.metrics or {}).get("method", ENSEMBLE_METHOD)
+
+
+def scene_of(job: Job) -> str:
+    return (job.config.get("scene") or {}).get("name") or (job.metrics or {}).get("scene", "?")
+
+
+def methods_table(jobs: list[Job]) -> tuple[str, str]:
+    """Paper Table 4: one row per job, method and scene first, then recall, median errors, time per image and
+    the map's size: ``map_size_mb`` where the localizer reports one (the SIFT baseline's features, 3D points and
+    retrieval index), else ``model_size_mb`` (an ensemble's map is its networks' fp32 weights)."""
+    head = ["method", "scene", "job", *[c[1] for c in METHOD_COLUMNS]]
+    rows = []
+    for j in sorted(jobs, key=lambda j: (scene_of(j), method_of(j) != ENSEMBLE_METHOD, method_of(j))):
+        m = dict(j.metrics or {})
+        m["size_mb"] = m.get("map_size_mb", m.get("model_size_mb"))
+        rows.append([method_of(j), scene_of(j), j.label, *[(_fmt(m.get(k), s), m.get(k, "")) for k, _, s in
+                                                              METHOD_COLUMNS]])
+    md = "| " + " | ".join(head) + " |\n|" + "---|" * len(head) + "\n"
+    md += "".join("| " + " | ".join([*r[:3], *[c[0] for c in r[3:]]]) + " |\n" for r in rows)
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["method", "scene", "job", *[c[0] for c in METHOD_COLUMNS]])
+    for r in rows:
+        w.writerow([*r[:3], *[c[1] for c in r[3:]]])
+    return md, buf.getvalue()
 
 
 def _stopped_by_guard(job: Job) -> bool:
@@ -298,6 +348,9 @@ def report(sweeps: list[Path], out_dir: Path | None = None, use_wandb: bool = Fa
     out_dir.mkdir(parents=True, exist_ok=True)
     md, csv_text = jobs_table(jobs)
     scene_md, scene_csv = recall_by_scene(jobs)
+    methods_md, methods_csv = methods_table(jobs)
+    atomic_write_text(out_dir / "methods.md", methods_md)
+    atomic_write_text(out_dir / "methods.csv", methods_csv)
     atomic_write_text(out_dir / "jobs.md", md)
     atomic_write_text(out_dir / "jobs.csv", csv_text)
     atomic_write_text(out_dir / "recall_by_scene.md", scene_md)
@@ -308,6 +361,7 @@ def report(sweeps: list[Path], out_dir: Path | None = None, use_wandb: bool = Fa
     bad = [j for j in jobs if j.status != "ok"]
     print(md)
     print(scene_md)
+    print(methods_md)
     if bad:
         print(f"{len(bad)} of {len(jobs)} jobs have no metrics:")
         for j in bad:
@@ -331,7 +385,8 @@ def _wandb_table(csv_text: str):
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("sweeps", nargs="+", type=Path, help="Hydra multirun folders (multirun/<task>/<time>)")
+    p.add_argument("sweeps", nargs="+", type=Path,
+                   help="Hydra multirun folders (multirun/<task>/<time>) or single run folders (outputs/<task>/<time>)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default: <first sweep>/report)")
     p.add_argument("--wandb", action="store_true", help="also log the tables and plots to wandb")
     a = p.parse_args(argv)

@@ -9,6 +9,8 @@ module, so an upgrade is fixed here.
   the legacy three-file layout of Indoor-6's ``indoor6-colmap/<scene>-tr/sparse/0``, spec section 1.7).
 - :func:`reconstruct_with_known_poses`: SIFT features, pose-guided pair selection, matching, geometric
   verification and triangulation with the given poses held fixed.
+- :class:`FeatureMap`, :func:`extract_sift_database`, :func:`triangulate_feature_map`, :class:`SiftExtractor`,
+  :func:`estimate_absolute_pose`: the pieces of a structure-based localizer (sldstar.pipelines.baseline).
 - :func:`undistort_model`: COLMAP image undistortion, so a distorted model becomes PINHOLE.
 - :func:`oracle_model`: a model made by projecting known points (unit tests only).
 
@@ -635,6 +637,52 @@ def _import_images(database_path: Path, image_dir: Path, names: list[str], camer
     return mode, reader
 
 
+
+def _sift_options(max_num_features: int, first_octave: int, num_threads: int) -> pycolmap.FeatureExtractionOptions:
+    """COLMAP's SIFT extraction options with the settings sldstar varies (the rest at COLMAP's defaults)."""
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = int(num_threads)
+    extraction.sift.max_num_features = int(max_num_features)
+    extraction.sift.first_octave = int(first_octave)
+    return extraction
+
+
+def _match_verify_triangulate(database_path: Path, image_dir: Path, names: list[str], R: np.ndarray, t: np.ndarray,
+                              pairs_path: Path, work_dir: Path, threads: int, max_epipolar_error_px: float,
+                              min_track_length: int, clock: _StepClock) -> pycolmap.Reconstruction:
+    """Steps 3-5 of :func:`reconstruct_with_known_poses` on a database that holds the images' features: match
+    the listed pairs, keep the matches the known poses' epipolar geometry allows, triangulate with the poses
+    held fixed. Returns the triangulated Reconstruction (also written to ``work_dir/triangulated``)."""
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = threads
+    matching.skip_geometric_verification = True  # verified below against the known poses instead
+    pairing = pycolmap.ImportedPairingOptions()
+    pairing.match_list_path = str(pairs_path)
+    pycolmap.match_image_pairs(str(database_path), matching, pairing)
+    clock.done("matching")
+
+    database = pycolmap.Database.open(str(database_path))
+    try:
+        rec = _posed_reconstruction(database, {name: i for i, name in enumerate(names)}, R, t)
+    finally:
+        database.close()
+    two_view = pycolmap.TwoViewGeometryOptions()
+    two_view.ransac.max_error = float(max_epipolar_error_px)
+    two_view.ransac.random_seed = 0
+    pycolmap.guided_geometric_verification(rec, str(database_path), two_view_geometry_options=two_view,
+                                           num_threads=threads)
+    clock.done("verification")
+
+    mapper = pycolmap.IncrementalPipelineOptions()
+    mapper.num_threads = threads
+    mapper.random_seed = mapper.mapper.random_seed = mapper.triangulation.random_seed = 0  # reproducible
+    mapper.triangulation.ignore_two_view_tracks = min_track_length > 2
+    triangulated_dir = work_dir / "triangulated"
+    triangulated_dir.mkdir(exist_ok=True)
+    return pycolmap.triangulate_points(rec, str(database_path), str(image_dir), str(triangulated_dir),
+                                       clear_points=True, options=mapper, refine_intrinsics=False)
+
+
 def reconstruct_with_known_poses(
     image_dir: str | os.PathLike, image_names: Sequence[str], K: np.ndarray, R: np.ndarray, t: np.ndarray,
     width: np.ndarray, height: np.ndarray, work_dir: str | os.PathLike, out_model_dir: str | os.PathLike, *,
@@ -705,43 +753,12 @@ def reconstruct_with_known_poses(
         clock = _StepClock(bar)
         mode, reader = _import_images(database_path, image_dir, names, cameras, width, height)
         clock.done("import")
-
-        extraction = pycolmap.FeatureExtractionOptions()
-        extraction.num_threads = threads
-        extraction.sift.max_num_features = int(max_num_features)
-        extraction.sift.first_octave = int(first_octave)
         pycolmap.extract_features(str(database_path), str(image_dir), names, camera_mode=mode,
-                                  reader_options=reader, extraction_options=extraction)
+                                  reader_options=reader,
+                                  extraction_options=_sift_options(max_num_features, first_octave, threads))
         clock.done("extraction")
-
-        matching = pycolmap.FeatureMatchingOptions()
-        matching.num_threads = threads
-        matching.skip_geometric_verification = True  # verified below against the known poses instead
-        pairing = pycolmap.ImportedPairingOptions()
-        pairing.match_list_path = str(pairs_path)
-        pycolmap.match_image_pairs(str(database_path), matching, pairing)
-        clock.done("matching")
-
-        database = pycolmap.Database.open(str(database_path))
-        try:
-            rec = _posed_reconstruction(database, {name: i for i, name in enumerate(names)}, R, t)
-        finally:
-            database.close()
-        two_view = pycolmap.TwoViewGeometryOptions()
-        two_view.ransac.max_error = float(max_epipolar_error_px)
-        two_view.ransac.random_seed = 0
-        pycolmap.guided_geometric_verification(rec, str(database_path), two_view_geometry_options=two_view,
-                                               num_threads=threads)
-        clock.done("verification")
-
-        mapper = pycolmap.IncrementalPipelineOptions()
-        mapper.num_threads = threads
-        mapper.random_seed = mapper.mapper.random_seed = mapper.triangulation.random_seed = 0  # reproducible
-        mapper.triangulation.ignore_two_view_tracks = min_track_length > 2
-        triangulated_dir = work_dir / "triangulated"
-        triangulated_dir.mkdir(exist_ok=True)
-        rec = pycolmap.triangulate_points(rec, str(database_path), str(image_dir), str(triangulated_dir),
-                                          clear_points=True, options=mapper, refine_intrinsics=False)
+        rec = _match_verify_triangulate(database_path, image_dir, names, R, t, pairs_path, work_dir, threads,
+                                        max_epipolar_error_px, min_track_length, clock)
         model = _model_from_reconstruction(rec, image_order=names)
         # Renumber images 1..I in input order, so the written model reads back in that order too.
         model = dataclasses.replace(model.select_points(model.track_lengths() >= min_track_length),
@@ -758,6 +775,169 @@ def reconstruct_with_known_poses(
     log.info("SfM with known poses: %d images, %d pairs, %d points in %.1f s", n, len(pairs),
              model.num_points, stats["seconds"]["total"])
     return model
+
+
+# ----------------------------------------------------------------------------------------------
+# Structure-based localization: features of a posed map, query features, absolute pose
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class FeatureMap:
+    """SIFT features of posed images and the 3D points triangulated from them (a structure-based map).
+
+    Keypoints of image i are rows ``offsets[i]:offsets[i+1]`` of ``keypoints`` / ``descriptors`` /
+    ``point_index`` (COLMAP's keypoint order); ``point_index`` is the row of the keypoint's 3D point in ``xyz``,
+    -1 where it was not triangulated.
+    """
+
+    image_names: list[str]  # (I,)
+    offsets: np.ndarray  # (I+1,) int64
+    keypoints: np.ndarray  # (N, 2) float32 pixels, COLMAP convention (top-left pixel centre at (0.5, 0.5))
+    descriptors: np.ndarray  # (N, 128) uint8 SIFT (COLMAP's L1-root normalisation)
+    point_index: np.ndarray  # (N,) int64
+    xyz: np.ndarray  # (P, 3) float64 world points, metres
+
+    def rows(self, i: int) -> slice:
+        return slice(int(self.offsets[i]), int(self.offsets[i + 1]))
+
+
+def extract_sift_database(image_dir: str | os.PathLike, image_names: Sequence[str], K: np.ndarray,
+                          width: np.ndarray, height: np.ndarray, database_path: str | os.PathLike, *,
+                          max_num_features: int = 4096, first_octave: int = -1, num_threads: int = -1) -> None:
+    """SIFT features of ``image_dir / name`` into a new COLMAP database (steps 1-2 of
+    :func:`reconstruct_with_known_poses`, same cameras and options). Written under a temporary name and renamed,
+    so ``database_path`` exists only when complete. Shapes: K (3, 3) or (I, 3, 3), width / height scalar or (I,).
+    """
+    image_dir, database_path = Path(image_dir), Path(database_path)
+    names = [str(name) for name in image_names]
+    n = len(names)
+    K = _per_image("K", K, (3, 3), n, np.float64)
+    width = _per_image("width", width, (), n, np.int64)
+    height = _per_image("height", height, (), n, np.int64)
+    missing = [name for name in names if not (image_dir / name).is_file()]
+    if missing:
+        raise SceneFormatError(image_dir / missing[0], f"missing image file ({len(missing)} of {n} images "
+                                                       f"missing under {image_dir})")
+    database_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = database_path.with_name(f".{database_path.name}.part")
+    tmp.unlink(missing_ok=True)
+    with _colmap_log_level(2):
+        mode, reader = _import_images(tmp, image_dir, names, [pinhole_camera_params(k) for k in K], width, height)
+        pycolmap.extract_features(str(tmp), str(image_dir), names, camera_mode=mode, reader_options=reader,
+                                  extraction_options=_sift_options(max_num_features, first_octave, num_threads))
+    os.replace(tmp, database_path)
+
+
+def triangulate_feature_map(features_database: str | os.PathLike, image_dir: str | os.PathLike,
+                            image_names: Sequence[str], R: np.ndarray, t: np.ndarray, work_dir: str | os.PathLike, *,
+                            num_neighbors: int = 15, max_view_angle_deg: float = 60.0,
+                            max_epipolar_error_px: float = 4.0, min_track_length: int = 2, num_threads: int = -1,
+                            progress: bool = True) -> FeatureMap:
+    """The map of a localizer: the images' features (a database from :func:`extract_sift_database`) matched
+    and triangulated with the known poses held fixed (steps 3-5 of :func:`reconstruct_with_known_poses`, on a
+    copy of the database in ``work_dir``), returned with every keypoint's descriptor and 3D point.
+    Points with fewer than ``min_track_length`` observations are dropped (their keypoints get -1)."""
+    work_dir = Path(work_dir)
+    names = [str(name) for name in image_names]
+    n = len(names)
+    R = _per_image("R", R, (3, 3), n, np.float64)
+    t = _per_image("t", t, (3,), n, np.float64)
+    pairs = select_image_pairs(R, t, num_neighbors, max_view_angle_deg)
+    if len(pairs) == 0:
+        raise ValueError(f"no two cameras look within {max_view_angle_deg} deg of each other: nothing to match")
+    work_dir.mkdir(parents=True, exist_ok=True)
+    database_path = work_dir / "database.db"
+    for stale in (database_path, work_dir / "database.db-wal", work_dir / "database.db-shm"):
+        stale.unlink(missing_ok=True)  # never extend a database left by an earlier run
+    shutil.copyfile(features_database, database_path)
+    pairs_path = work_dir / "pairs.txt"
+    atomic_write_text(pairs_path, "".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
+    with _colmap_log_level(2), tqdm(total=3, desc="map: match + triangulate", disable=not progress) as bar:
+        clock = _StepClock(bar)
+        rec = _match_verify_triangulate(database_path, Path(image_dir), names, R, t, pairs_path, work_dir,
+                                        int(num_threads), max_epipolar_error_px, min_track_length, clock)
+        clock.done("triangulation")
+    point_ids = np.array([pid for pid, p in rec.points3D.items() if p.track.length() >= min_track_length],
+                         dtype=np.int64)
+    point_ids.sort()
+    xyz = np.array([rec.points3D[int(pid)].xyz for pid in point_ids], dtype=np.float64).reshape(-1, 3)
+    keypoints, descriptors, point_index = [], [], []
+    by_name = {img.name: img for img in rec.images.values()}
+    database = pycolmap.Database.open(str(database_path))
+    try:
+        for name in names:
+            image = by_name[name]
+            kp = database.read_keypoints(image.image_id)
+            desc = np.asarray(database.read_descriptors(image.image_id).data, dtype=np.uint8)
+            if len(kp) != len(desc):
+                raise ValueError(f"{database_path}: image {name!r} has {len(kp)} keypoints but {len(desc)} "
+                                 "descriptors")
+            index = np.full(len(kp), -1, dtype=np.int64)
+            kp_idx = image.get_observation_point2D_idxs()
+            if kp_idx:
+                pids = np.fromiter((p.point3D_id for p in image.get_observation_points2D()), dtype=np.int64,
+                                   count=len(kp_idx))
+                rows = np.searchsorted(point_ids, pids)
+                kept = (rows < len(point_ids)) & (point_ids[np.minimum(rows, len(point_ids) - 1)] == pids)
+                index[np.asarray(kp_idx, dtype=np.int64)[kept]] = rows[kept]
+            keypoints.append(np.asarray(kp, dtype=np.float32).reshape(len(kp), -1)[:, :2])  # x, y, affine
+            descriptors.append(desc.reshape(-1, 128))
+            point_index.append(index)
+    finally:
+        database.close()
+    atomic_write_text(work_dir / "timings.json", json.dumps({**clock.summary(), "num_images": n,
+                                                             "num_pairs": len(pairs), "num_points": len(xyz)},
+                                                            indent=2))
+    if len(xyz) == 0:
+        raise ValueError(f"map of {n} images in {image_dir} triangulated no 3D points (matches: {database_path})")
+    return FeatureMap(names, np.concatenate([[0], np.cumsum([len(k) for k in keypoints])]).astype(np.int64),
+                      np.concatenate(keypoints), np.concatenate(descriptors), np.concatenate(point_index), xyz)
+
+
+class SiftExtractor:
+    """COLMAP's SIFT on one image file at a time, with the options of :func:`extract_sift_database` (so query
+    and map features are comparable); the image is read as COLMAP's reader does (grey, 8 bit)."""
+
+    def __init__(self, max_num_features: int = 4096, first_octave: int = -1, num_threads: int = 1):
+        with _colmap_log_level(2):
+            self._extractor = pycolmap.FeatureExtractor.create(_sift_options(max_num_features, first_octave,
+                                                                             num_threads))
+
+    def __call__(self, path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+        """Keypoints (N, 2) float32 (COLMAP pixel convention) and descriptors (N, 128) uint8 of one image."""
+        bitmap = pycolmap.Bitmap.read(str(path), False)
+        if bitmap is None:
+            raise SceneFormatError(Path(path), "cannot read image file")
+        keypoints, descriptors = self._extractor.extract(bitmap)
+        xy = np.array([(k.x, k.y) for k in keypoints], dtype=np.float32).reshape(-1, 2)
+        return xy, np.asarray(descriptors.data, dtype=np.uint8).reshape(-1, 128)
+
+
+def estimate_absolute_pose(points2D: np.ndarray, points3D: np.ndarray, K: np.ndarray, width: int, height: int, *,
+                           max_error_px: float = 12.0, min_inlier_ratio: float = 0.01, max_num_trials: int = 10000,
+                           random_seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """cam_from_world (R (3, 3), t (3,)) and the inlier mask (M,) of 2D-3D matches by COLMAP's LO-RANSAC P3P
+    followed by non-linear refinement on the inliers (``pycolmap.estimate_and_refine_absolute_pose``), or None
+    when no pose is found. points2D (M, 2) pixels (COLMAP convention), points3D (M, 3) world, K (3, 3) pinhole."""
+    points2D = np.asarray(points2D, dtype=np.float64).reshape(-1, 2)
+    points3D = np.asarray(points3D, dtype=np.float64).reshape(-1, 3)
+    if len(points2D) != len(points3D):
+        raise ValueError(f"estimate_absolute_pose: {len(points2D)} 2D points but {len(points3D)} 3D points")
+    if len(points2D) < 4:
+        return None
+    model, params = pinhole_camera_params(K)
+    camera = _camera(model, width, height, params, 1)
+    options = pycolmap.AbsolutePoseEstimationOptions()
+    options.ransac.max_error = float(max_error_px)
+    options.ransac.min_inlier_ratio = float(min_inlier_ratio)
+    options.ransac.max_num_trials = int(max_num_trials)
+    options.ransac.random_seed = int(random_seed)
+    result = pycolmap.estimate_and_refine_absolute_pose(points2D, points3D, camera, options)
+    if result is None:
+        return None
+    pose = result["cam_from_world"].matrix()
+    return pose[:, :3].copy(), pose[:, 3].copy(), np.asarray(result["inlier_mask"], dtype=bool)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -13,6 +13,13 @@ SFM_MODES = ("colmap", "oracle")
 SUPERSAMPLE_FACTORS = (1, 2)
 
 
+#: The Indoor-6 difficulty options (scene=synthetic_hard), each off at its default (see docs/baseline.md).
+DIFFICULTY_FIELDS = ("windows_per_room", "sun_intensity", "sky_intensity", "lamps_off_probability",
+                     "test_light_scale", "auto_exposure", "sensor_photons", "read_noise_electrons", "motion_blur_px",
+                     "defocus_px", "plain_wall_fraction", "poster_density", "repeated_furniture",
+                     "moved_objects_per_session")
+
+
 class SyntheticConfigError(ValueError):
     """A :class:`SyntheticSceneConfig` field has an impossible value."""
 
@@ -79,6 +86,26 @@ class SyntheticSceneConfig:
     oracle_num_points: int = 3000  # oracle mode: points sampled on the true mesh
     oracle_noise_px: float = 0.5  # oracle mode: std of the keypoint noise
 
+    # --- Indoor-6 difficulties (scene=synthetic_hard); each one off by default, so that its effect can be
+    # measured alone and the default scene stays exactly what it was (same files, same cache hash) -----------
+    # light: sessions under very different light
+    windows_per_room: int = 0  # windows on walls without a door: sky light and a sun that moves between sessions
+    sun_intensity: float = 6.0  # sun irradiance through a window, in units of a lamp's irradiance at 1 m
+    sky_intensity: float = 1.5  # each window's diffuse sky light, in the same units (one point light per m^2)
+    lamps_off_probability: float = 0.0  # chance that a training / validation session has every ceiling lamp off
+    test_light_scale: float = 1.0  # < 1: the test session is an evening one: no daylight, lamps and ambient dimmed
+    # camera
+    auto_exposure: bool = False  # meter every image (clipped gain 1/4..4) instead of one exposure per session
+    sensor_photons: float = 0.0  # > 0: Poisson-Gaussian noise; electrons at linear value 1 under typical light
+    read_noise_electrons: float = 3.0  # Gaussian read noise of the Poisson-Gaussian model (electrons)
+    motion_blur_px: float = 0.0  # hand-held motion blur: a line of U(0.25, 1) x this length, random direction
+    defocus_px: float = 0.0  # defocus: a disk of radius U(0, 1) x this
+    # texture
+    plain_wall_fraction: float = 0.0  # chance that a wall or ceiling is plain paint (no posters, marks, clock)
+    poster_density: float = 1.0  # scales the posters and notes on walls
+    repeated_furniture: float = 0.0  # chance that a piece is a copy (size and textures) of an earlier one of its kind
+    moved_objects_per_session: int = 0  # free-standing pieces moved (turned, shifted) in every session but the first
+
     def __post_init__(self) -> None:
         self.validate()
 
@@ -134,6 +161,17 @@ class SyntheticSceneConfig:
         need(self.sfm in SFM_MODES, "sfm", f"one of {SFM_MODES} ('oracle' is for unit tests only)")
         need(self.sfm_max_num_features >= 64, "sfm_max_num_features", ">= 64")
         need(self.oracle_num_points >= 1, "oracle_num_points", ">= 1")
+        need(self.windows_per_room >= 0, "windows_per_room", ">= 0")
+        need(self.sun_intensity >= 0 and self.sky_intensity >= 0, "sun_intensity", ">= 0 (and sky_intensity too)")
+        need(0.0 <= self.lamps_off_probability <= 1.0, "lamps_off_probability", "a probability in [0, 1]")
+        need(0.0 < self.test_light_scale <= 1.0, "test_light_scale", "in (0, 1]")
+        need(self.sensor_photons >= 0 and self.read_noise_electrons >= 0, "sensor_photons",
+             ">= 0 (and read_noise_electrons too)")
+        need(self.motion_blur_px >= 0 and self.defocus_px >= 0, "motion_blur_px", ">= 0 (and defocus_px too)")
+        need(0.0 <= self.plain_wall_fraction <= 1.0, "plain_wall_fraction", "a probability in [0, 1]")
+        need(self.poster_density >= 0, "poster_density", ">= 0")
+        need(0.0 <= self.repeated_furniture <= 1.0, "repeated_furniture", "a probability in [0, 1]")
+        need(self.moved_objects_per_session >= 0, "moved_objects_per_session", ">= 0")
 
     # ------------------------------------------------------------------------------------------------
     @property
@@ -149,6 +187,12 @@ class SyntheticSceneConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def identity(self) -> dict:
+        """The fields that make the scene: :meth:`to_dict` without the difficulty fields left at their defaults
+        (hashed for the cache, so a scene generated before those options existed keeps its hash)."""
+        defaults = {f.name: f.default for f in fields(self) if f.name in DIFFICULTY_FIELDS}
+        return {k: v for k, v in self.to_dict().items() if k not in defaults or v != defaults[k]}
 
     @classmethod
     def from_dict(cls, data: dict) -> SyntheticSceneConfig:

@@ -53,7 +53,7 @@ from sldstar.scene.synthetic.render import Raycaster, Renderer, visible_points
 from sldstar.scene.synthetic.statistics import scene_statistics
 from sldstar.scene.synthetic.textures import TextureAtlas, make_texture
 from sldstar.scene.synthetic.trajectory import Coverage, Trajectory, plan_trajectory
-from sldstar.scene.synthetic.world import World, WorldGenerationError, build_world
+from sldstar.scene.synthetic.world import World, WorldGenerationError, build_world, moved_world
 from sldstar.visibility.tsdf import write_mesh
 
 log = logging.getLogger(__name__)
@@ -62,11 +62,15 @@ log = logging.getLogger(__name__)
 GENERATOR_VERSION = 1
 CONFIG_FILE = "synthetic_config.json"
 REPORT_FILE = "generation_report.json"
+MOVED_FILE = "moved_objects.json"  # session id -> furniture moved in it (config moved_objects_per_session)
 
 # Independent random streams (SeedSequence([seed, stream, ...])): changing one stage's consumption of
 # random numbers never changes another stage's output.
 _STREAM_LAYOUT, _STREAM_TEXTURE, _STREAM_LIGHTING, _STREAM_TRAJECTORY = 1, 2, 3, 4
 _STREAM_SENSOR, _STREAM_DEPTH, _STREAM_ORACLE = 5, 6, 7
+# The difficulty options (config DIFFICULTY_FIELDS) draw from streams of their own: switching one on changes
+# only what it is about, and with all of them off no stream above is consumed differently.
+_STREAM_DIFFICULTY_WORLD, _STREAM_DIFFICULTY_LIGHT, _STREAM_DIFFICULTY_MOVES = 8, 9, 10
 
 
 def _rng(cfg: SyntheticSceneConfig, stream: int, *keys: int) -> np.random.Generator:
@@ -90,7 +94,7 @@ def ground_truth_mesh_path(root: str | os.PathLike, scene: str) -> Path:
 
 def scene_config_hash(cfg: SyntheticSceneConfig) -> str:
     """Cache key: hash of the config and :data:`GENERATOR_VERSION`."""
-    return config_hash({"config": cfg.to_dict(), "generator_version": GENERATOR_VERSION})
+    return config_hash({"config": cfg.identity(), "generator_version": GENERATOR_VERSION})
 
 
 def _colmap_dir(root: Path, name: str) -> Path:
@@ -159,7 +163,8 @@ def session_lightings(world: World, cfg: SyntheticSceneConfig, sessions: list[Se
     for s in sorted(sessions, key=lambda s: s.split == "test"):
         training = [out[t.session_id] for t in sessions if t.split == "train" and t.session_id in out]
         out[s.session_id] = sample_session_lighting(world, cfg, _rng(cfg, _STREAM_LIGHTING, s.session_id),
-                                                    s.session_id, s.split, training)
+                                                    s.session_id, s.split, training,
+                                                    _rng(cfg, _STREAM_DIFFICULTY_LIGHT, s.session_id))
     return [out[s.session_id] for s in sessions]
 
 
@@ -208,10 +213,31 @@ def _progress(iterable, progress: bool, **kw):
 
 
 def _build_textures(world: World, cfg: SyntheticSceneConfig, progress: bool) -> TextureAtlas:
-    textures = [make_texture(s.material, s.size_uv, cfg.texels_per_metre, cfg.texture_detail, s.params,
-                             _rng(cfg, _STREAM_TEXTURE, i))
-                for i, s in enumerate(_progress(world.surfaces, progress, desc="textures", unit="surface"))]
+    textures = []
+    for i, s in enumerate(_progress(world.surfaces, progress, desc="textures", unit="surface")):
+        textures.append(textures[s.texture_of] if s.texture_of >= 0 else  # a repeated piece of furniture
+                        make_texture(s.material, s.size_uv, cfg.texels_per_metre, cfg.texture_detail, s.params,
+                                     _rng(cfg, _STREAM_TEXTURE, i)))
     return TextureAtlas(textures, np.array([s.size_uv for s in world.surfaces]))
+
+
+def session_renderers(world: World, atlas: TextureAtlas, caster: Raycaster, cfg: SyntheticSceneConfig,
+                      sessions: list[Session], trajectories: list[Trajectory]) -> tuple[dict[int, Renderer], dict]:
+    """The renderer of every session, and the furniture moved in each (config moved_objects_per_session): the
+    first session sees the world as built (the ground-truth mesh), every later one its own moved copy."""
+    base = Renderer(world, atlas, caster, cfg.supersample, cfg.sensor_noise, cfg.vignetting, camera=cfg)
+    renderers, moved = {}, {}
+    for k, (s, traj) in enumerate(zip(sessions, trajectories, strict=True)):
+        if k == 0 or cfg.moved_objects_per_session == 0:
+            renderers[s.session_id] = base
+            continue
+        centres = -np.einsum("nji,nj->ni", traj.R, traj.t)
+        moved_w, names = moved_world(world, cfg.moved_objects_per_session,
+                                     _rng(cfg, _STREAM_DIFFICULTY_MOVES, s.session_id), centres)
+        moved[s.session_id] = names
+        renderers[s.session_id] = Renderer(moved_w, atlas, Raycaster(moved_w.vertices, moved_w.triangles),
+                                           cfg.supersample, cfg.sensor_noise, cfg.vignetting, camera=cfg)
+    return renderers, moved
 
 
 def _encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:
@@ -266,15 +292,15 @@ def _generate_into(cfg: SyntheticSceneConfig, tmp_root: Path, name: str, progres
         d.mkdir(parents=True)
 
     with timer("world"):
-        world = build_world(cfg, _rng(cfg, _STREAM_LAYOUT))
+        world = build_world(cfg, _rng(cfg, _STREAM_LAYOUT), _rng(cfg, _STREAM_DIFFICULTY_WORLD))
         caster = Raycaster(world.vertices, world.triangles)
     with timer("textures"):
         atlas = _build_textures(world, cfg, progress)
-    renderer = Renderer(world, atlas, caster, cfg.supersample, cfg.sensor_noise, cfg.vignetting)
     sessions = plan_sessions(cfg)
     with timer("trajectories"):
         lightings = session_lightings(world, cfg, sessions)
         trajectories = plan_trajectories(world, caster, cfg, sessions)
+        renderers, moved = session_renderers(world, atlas, caster, cfg, sessions, trajectories)
 
     K = intrinsics_matrix_of(cfg)
     frames: list[_Frame] = []
@@ -287,8 +313,8 @@ def _generate_into(cfg: SyntheticSceneConfig, tmp_root: Path, name: str, progres
     def render_frame(k: int) -> tuple[float, float]:
         """Render, write and simulate the depth of frame k; returns the depth affine map (a, b)."""
         f = frames[k]
-        rgb, depth = renderer.render(K, f.R, f.t, cfg.width, cfg.height, lighting_of[f.session_id],
-                                     _rng(cfg, _STREAM_SENSOR, k))
+        rgb, depth = renderers[f.session_id].render(K, f.R, f.t, cfg.width, cfg.height, lighting_of[f.session_id],
+                                                    _rng(cfg, _STREAM_SENSOR, k))
         if not np.all(np.isfinite(depth)):
             raise WorldGenerationError(f"{f.image_name}: {int(np.sum(~np.isfinite(depth)))} rays left the world "
                                        "(the room shell is not closed)")
@@ -333,6 +359,8 @@ def _generate_into(cfg: SyntheticSceneConfig, tmp_root: Path, name: str, progres
     surfaces = [{"id": i, "name": s.name, "material": s.material, "role": s.role, "size_uv_m": list(s.size_uv)}
                 for i, s in enumerate(world.surfaces)]
     atomic_write_text(gt_dir / "surfaces.json", json.dumps(surfaces, indent=1))
+    if moved:
+        atomic_write_text(gt_dir / MOVED_FILE, json.dumps({str(k): v for k, v in moved.items()}, indent=1))
     return {"seconds": timer.seconds, "statistics": stats, "num_images": len(frames),
             "num_surfaces": len(world.surfaces), "num_triangles": int(len(world.triangles)),
             "texels": int(len(atlas.texels)), "sfm": cfg.sfm}

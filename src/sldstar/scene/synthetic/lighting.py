@@ -41,16 +41,29 @@ class SessionLighting:
     ambient_colour: list[float]
     lights: list[PointLight] = field(default_factory=list)
     exposure: float = 1.0  # radiance multiplier applied before the camera response
+    # Daylight (config windows_per_room > 0): the sun's direction (unit, towards the sun), colour and
+    # irradiance through the windows, each window's sky light, and the radiance of the window panes.
+    sun_direction: list[float] | None = None
+    sun_colour: list[float] = field(default_factory=lambda: [1.0, 1.0, 1.0])
+    sun_intensity: float = 0.0
+    sky_lights: list[PointLight] = field(default_factory=list)
+    window_radiance: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if self.sun_direction is None and not self.sky_lights:  # no daylight: the record it had before daylight
+            for key in ("sun_direction", "sun_colour", "sun_intensity", "sky_lights", "window_radiance"):
+                d.pop(key)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> SessionLighting:
-        return cls(**{**d, "lights": [PointLight(**light) for light in d["lights"]]})
+        return cls(**{**d, "lights": [PointLight(**light) for light in d["lights"]],
+                      "sky_lights": [PointLight(**light) for light in d.get("sky_lights", [])]})
 
     def lights_on(self) -> list[PointLight]:
-        return [light for light in self.lights if light.on and light.intensity > 0]
+        """Every point light that is on: the lamps and the windows' sky lights."""
+        return [light for light in self.lights + self.sky_lights if light.on and light.intensity > 0]
 
     def positions(self) -> np.ndarray:
         return np.array([light.position for light in self.lights]).reshape(-1, 3)
@@ -92,10 +105,51 @@ def _sample_position(room, cfg: SyntheticSceneConfig, rng, avoid: np.ndarray, mi
     return best  # the room is too small to honour min_dist everywhere; take the farthest candidate
 
 
+#: Colour temperature of sunlight and of the sky seen through a window.
+SUN_KELVIN, SKY_KELVIN = 5200.0, 9000.0
+SUN_ELEVATION_DEG = (12.0, 55.0)
+
+
+def _apply_difficulties(lighting: SessionLighting, world: World, cfg: SyntheticSceneConfig,
+                        rng: np.random.Generator) -> None:
+    """In place, before the exposure is metered: the light difficulties of the config (all off by default).
+
+    Daylight (windows): a sun at a random azimuth and elevation (so its patches move from session to session)
+    and each window's sky light. Lamps off (training / validation sessions, ``lamps_off_probability``). The
+    test session, with ``test_light_scale`` < 1, is an evening session: no daylight, lamps and ambient dimmed.
+    ``rng`` is a stream of its own, so these choices never change the rest of the lighting.
+    """
+    is_test = lighting.split == "test"
+    evening = is_test and cfg.test_light_scale < 1.0
+    if world.windows and not evening:
+        az, el = rng.uniform(0.0, 2 * np.pi), np.radians(rng.uniform(*SUN_ELEVATION_DEG))
+        lighting.sun_direction = [float(np.cos(el) * np.cos(az)), float(np.cos(el) * np.sin(az)), float(np.sin(el))]
+        lighting.sun_colour = [float(c) for c in colour_temperature_rgb(SUN_KELVIN)]
+        # clouds: the sun's strength varies between sessions; the sky light with it, less so
+        strength = float(rng.uniform(0.5, 1.0))
+        lighting.sun_intensity = cfg.sun_intensity * strength
+        sky = colour_temperature_rgb(SKY_KELVIN)
+        level = cfg.sky_intensity * (0.5 + 0.5 * strength)
+        for w in world.windows:
+            p = np.asarray(w.centre) + 0.3 * np.asarray(w.normal)  # just inside the room, in front of the pane
+            lighting.sky_lights.append(PointLight([float(x) for x in p], [float(c) for c in sky],
+                                                  float(level * w.area)))
+        lighting.window_radiance = [float(c) for c in sky * level * 4.0]  # panes are far brighter than walls
+    if not is_test and cfg.lamps_off_probability > 0 and rng.random() < cfg.lamps_off_probability:
+        for light in lighting.lights:
+            light.on = False
+    if evening:
+        for light in lighting.lights:
+            light.intensity *= cfg.test_light_scale
+        lighting.ambient *= cfg.test_light_scale
+
+
 def sample_session_lighting(world: World, cfg: SyntheticSceneConfig, rng: np.random.Generator, session_id: int,
-                            split: str, training: list[SessionLighting]) -> SessionLighting:
+                            split: str, training: list[SessionLighting],
+                            difficulty_rng: np.random.Generator | None = None) -> SessionLighting:
     """Random lighting of one session. ``training`` (the training sessions' lighting) is used for a test
-    session only: its lights keep away from every training light, are tinted, and one of them is off."""
+    session only: its lights keep away from every training light, are tinted, and one of them is off.
+    ``difficulty_rng`` draws the light difficulties of the config (see :func:`_apply_difficulties`)."""
     is_test = split == "test"
     lights: list[PointLight] = []
     avoid = np.concatenate([s.positions() for s in training]) if (is_test and training) else np.zeros((0, 3))
@@ -119,6 +173,8 @@ def sample_session_lighting(world: World, cfg: SyntheticSceneConfig, rng: np.ran
     mean_intensity = float(np.mean([light.intensity for light in lights]))
     ambient = float(rng.uniform(*cfg.ambient_range)) * mean_intensity
     lighting = SessionLighting(session_id, split, ambient, [float(c) for c in ambient_colour], lights)
+    if difficulty_rng is not None:
+        _apply_difficulties(lighting, world, cfg, difficulty_rng)
     # Automatic exposure: median irradiance over wall and furniture points -> EXPOSURE_TARGET, then jitter
     # (cameras under- and over-expose from session to session).
     probe = np.random.default_rng(rng.integers(1 << 62))

@@ -13,16 +13,24 @@ open3d reports (in units of the direction length) *is* the z-depth in metres.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 
 from sldstar.geometry import camera_center, inside_image, project
+from sldstar.scene.synthetic.config import SyntheticSceneConfig
 from sldstar.scene.synthetic.lighting import LIGHT_SOFTENING_M2, SessionLighting
 from sldstar.scene.synthetic.textures import TextureAtlas
 from sldstar.scene.synthetic.world import World
 
 SHADOW_OFFSET_M = 1e-3  # shadow rays start this far off the surface (no self-shadowing)
+#: Camera model of the difficulty options (config auto_exposure, sensor_photons): the exposure of the default
+#: scene's sessions is about TYPICAL_EXPOSURE (their lighting.json), and a metering camera aims at a mean linear
+#: value of METERING_TARGET (EXPOSURE_TARGET x a mid albedo of 0.5), with its gain limited to AUTO_GAIN_RANGE.
+TYPICAL_EXPOSURE = 1.1
+METERING_TARGET = 0.125
+AUTO_GAIN_RANGE = (0.25, 4.0)
 _CHUNK = 1 << 19  # rays per open3d call: bounds peak memory
 
 
@@ -101,7 +109,10 @@ class Renderer:
     """Renders images and true depth maps of a :class:`World` with a :class:`TextureAtlas`."""
 
     def __init__(self, world: World, atlas: TextureAtlas, raycaster: Raycaster, supersample: int = 1,
-                 sensor_noise: float = 0.0, vignetting: float = 0.0):
+                 sensor_noise: float = 0.0, vignetting: float = 0.0, camera: SyntheticSceneConfig | None = None):
+        """``camera``: a config whose camera difficulties (auto_exposure, sensor_photons, read_noise_electrons,
+        motion_blur_px, defocus_px) apply; None, or a config with them off, renders as before they existed."""
+        self.camera = camera
         self.world = world
         self.atlas = atlas
         self.raycaster = raycaster
@@ -113,6 +124,7 @@ class Renderer:
             np.ascontiguousarray(np.asarray(a, np.float32).T)
             for a in (world.tri_origin, world.tri_u, world.tri_v, world.tri_normal))
         self._uv0 = np.asarray(world.tri_uv0, np.float32)
+        self._emissive = np.array([s.role == "window" for s in world.surfaces], bool)[world.tri_surface]
 
     def radiance(self, origins: np.ndarray, directions: np.ndarray,
                  lighting: SessionLighting) -> tuple[np.ndarray, np.ndarray]:
@@ -152,8 +164,39 @@ class Renderer:
             gain = (np.float32(light.intensity) * cos_dist[lit] / np.sqrt(dist2[lit])
                     / (dist2[lit] + np.float32(LIGHT_SOFTENING_M2)))
             E[:, lit] += np.asarray(light.colour, np.float32)[:, None] * gain
+        if lighting.sun_intensity > 0 and self.world.windows:
+            self._add_sunlight(E, start, n, lighting)
+        emissive = self._emissive[prim]
+        if np.any(emissive):  # window panes shine with the sky's radiance, whatever falls on them
+            E[:, emissive] = np.asarray(lighting.window_radiance, np.float32)[:, None]
         out[hit] = albedo * E.T
         return out, s
+
+    def _add_sunlight(self, E: np.ndarray, start: np.ndarray, n: np.ndarray, lighting: SessionLighting) -> None:
+        """In place: the sun's irradiance (3, N) on the points ``start`` (3, N) with normals ``n`` (3, N) whose
+        ray towards the sun leaves the room through a window pane unblocked (hard shadows, sun patches)."""
+        d = np.asarray(lighting.sun_direction, np.float32)
+        cos = d @ n
+        gain = np.float32(lighting.sun_intensity) * np.asarray(lighting.sun_colour, np.float32)
+        for w in self.world.windows:
+            c, wn, wu = (np.asarray(a, np.float32) for a in (w.centre, w.normal, w.u_axis))
+            towards = float(d @ wn)
+            if towards >= -1e-6:  # the sun is on the room's side of this wall: no light through it
+                continue
+            depth = (start - c[:, None]).T @ wn  # distance in front of the wall
+            cand = np.flatnonzero((cos > 0) & (depth > 0))
+            if len(cand) == 0:
+                continue
+            q = start[:, cand] + (depth[cand] / -towards)[None] * d[:, None]  # where the ray meets the wall
+            rel = q - c[:, None]
+            inside = (np.abs(wu @ rel) < w.half_size[0]) & (np.abs(rel[2]) < w.half_size[1])
+            cand, q = cand[inside], q[:, inside]
+            if len(cand) == 0:
+                continue
+            end = q + np.float32(3e-3) * wn[:, None]  # stop in front of the pane (2 mm in front of the wall)
+            free = ~self.raycaster.segment_blocked(start[:, cand].T.astype(np.float64), end.T.astype(np.float64))
+            lit = cand[free]
+            E[:, lit] += gain[:, None] * cos[lit][None]
 
     def _cull_through_walls(self, lit: np.ndarray, start: np.ndarray, start_room: np.ndarray, L: np.ndarray) -> None:
         """In place: clear ``lit`` where the segment start -> light must go through a wall.
@@ -201,7 +244,60 @@ class Renderer:
             depth = self.depth(K, R, t, width, height)  # sub-pixel hits are not at the pixel centre
         else:
             depth = s.reshape(height, width).astype(np.float32)
-        return self.expose(L, lighting.exposure, K, rng), depth
+        cam = self.camera
+        if cam is None or not (cam.auto_exposure or cam.sensor_photons > 0 or cam.motion_blur_px > 0
+                               or cam.defocus_px > 0):
+            return self.expose(L, lighting.exposure, K, rng), depth
+        return self.camera_response(L, lighting.exposure, K, rng), depth
+
+    def camera_response(self, radiance_HW3: np.ndarray, exposure: float, K: np.ndarray,
+                        rng: np.random.Generator) -> np.ndarray:
+        """:meth:`expose` with the camera difficulties of ``self.camera``, in the order a camera applies them:
+        optics (defocus disk, motion-blur line, on the linear radiance), metering (auto exposure), vignetting,
+        Poisson-Gaussian sensor noise (photon count ~ scene radiance, so dim sessions are noisier once their
+        exposure is raised), gamma, 8 bit."""
+        cam = self.camera
+        L = np.ascontiguousarray(radiance_HW3, dtype=np.float32)
+        if cam.defocus_px > 0:
+            r = cam.defocus_px * rng.uniform(0.0, 1.0)
+            if r >= 0.5:
+                size = 2 * int(np.ceil(r)) + 1
+                yy, xx = np.mgrid[:size, :size] - size // 2
+                disk = (xx**2 + yy**2 <= r * r).astype(np.float32)
+                L = cv2.filter2D(L, -1, disk / disk.sum(), borderType=cv2.BORDER_REFLECT)
+        if cam.motion_blur_px > 0:
+            length = cam.motion_blur_px * rng.uniform(0.25, 1.0)
+            angle = rng.uniform(0.0, np.pi)
+            size = 2 * int(np.ceil(length / 2)) + 1
+            line = np.zeros((size, size), np.float32)
+            half = length / 2
+            p0 = (size // 2 - half * np.cos(angle), size // 2 - half * np.sin(angle))
+            p1 = (size // 2 + half * np.cos(angle), size // 2 + half * np.sin(angle))
+            cv2.line(line, (int(round(p0[0] * 16)), int(round(p0[1] * 16))),
+                     (int(round(p1[0] * 16)), int(round(p1[1] * 16))), 1.0, 1, cv2.LINE_AA, shift=4)
+            L = cv2.filter2D(L, -1, line / line.sum(), borderType=cv2.BORDER_REFLECT)
+        if cam.auto_exposure:
+            metered = float(np.mean(L @ np.array([0.2126, 0.7152, 0.0722], np.float32))) * exposure
+            exposure *= float(np.clip(METERING_TARGET / max(metered, 1e-9), *AUTO_GAIN_RANGE))
+        H, W = L.shape[:2]
+        x = (np.arange(W) + 0.5 - K[0, 2]) / K[0, 0]
+        y = (np.arange(H) + 0.5 - K[1, 2]) / K[1, 1]
+        r2 = x[None, :] ** 2 + y[:, None] ** 2
+        corner = ((W / 2 / K[0, 0]) ** 2 + (H / 2 / K[1, 1]) ** 2)
+        vignette = (1.0 - self.vignetting * (r2 / corner)).astype(np.float32)
+        if cam.sensor_photons > 0:
+            # electrons per unit of scene radiance: sensor_photons at linear value 1 under typical exposure
+            per_radiance = cam.sensor_photons * TYPICAL_EXPOSURE
+            electrons = rng.poisson(np.clip(L * vignette[..., None], 0, None) * per_radiance).astype(np.float32)
+            electrons += np.float32(cam.read_noise_electrons) * rng.standard_normal(L.shape, dtype=np.float32)
+            v = electrons * np.float32(exposure / per_radiance)
+        else:
+            v = L * (exposure * vignette)[..., None]
+            if self.sensor_noise > 0:
+                sigma = self.sensor_noise * np.sqrt(np.clip(v, 0, None) / 0.18 + 0.05)
+                v = v + sigma * rng.standard_normal(v.shape, dtype=np.float32)
+        srgb = np.clip(v, 0.0, 1.0) ** (1.0 / 2.2)
+        return (srgb * 255.0 + 0.5).astype(np.uint8)
 
     def expose(self, radiance_HW3: np.ndarray, exposure: float, K: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Camera response: exposure, vignetting (cos^4-like falloff), noise, gamma 1/2.2, 8-bit."""

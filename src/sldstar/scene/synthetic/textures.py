@@ -267,17 +267,18 @@ def scatter_marks(img: np.ndarray, rng, tpm: float, density_per_m2: float, dark:
 # ----------------------------------------------------------------------------------------------
 
 
-def _wall_decor(img: np.ndarray, rng, tpm: float, detail: float, coverage: float) -> None:
-    """Posters, frames, notes, a clock, switches and sockets on a wall texture, in place."""
+def _wall_decor(img: np.ndarray, rng, tpm: float, detail: float, coverage: float, posters: float = 1.0) -> None:
+    """Posters, frames, notes, a clock, switches and sockets on a wall texture, in place. ``posters`` scales the
+    number of posters and notes (config poster_density)."""
     H, W = img.shape[:2]
     area = W * H / tpm**2
-    n_posters = int(rng.poisson(max(0.5, coverage * detail * area / 0.35)))
+    n_posters = int(rng.poisson(max(0.5 * posters, coverage * detail * posters * area / 0.35)))
     sizes = [(int(rng.uniform(0.25, 0.9) * tpm), int(rng.uniform(0.3, 1.1) * tpm)) for _ in range(n_posters)]
     band = (int(max(0, H - 2.15 * tpm)), int(max(1, H - 0.55 * tpm)))  # 0.55 m .. 2.15 m above the floor
     taken: list = []
     for x, y, w, h in place_rects(rng, W, H, sizes, band, taken):
         paste(img, poster(rng, w, h, tpm), x, y)
-    notes = [(int(rng.uniform(0.06, 0.12) * tpm),) * 2 for _ in range(int(rng.poisson(4 * detail)))]
+    notes = [(int(rng.uniform(0.06, 0.12) * tpm),) * 2 for _ in range(int(rng.poisson(4 * detail * posters)))]
     for x, y, w, h in place_rects(rng, W, H, notes, band, taken):
         note = _to_u8(shaded_base(rng, h, w, random_colour(rng, (0.3, 0.8), (0.8, 1.0)), tpm, 0.03, 0.1))
         text_block(note, rng, 1, 1, w - 1, h - 1, max(3.0, 0.012 * tpm), (40, 40, 60))
@@ -313,9 +314,12 @@ def _baseboard(img: np.ndarray, rng, tpm: float) -> None:
 
 
 def painted_wall(rng, W: int, H: int, tpm: float, detail: float, params: dict) -> np.ndarray:
+    """Paint with marks and wall decor; ``params["plain"]`` (config plain_wall_fraction): the paint's faint
+    shading and the baseboard only."""
     img = _to_u8(shaded_base(rng, H, W, params["colour"], tpm, variation=0.07, stain_m=0.7))
-    scatter_marks(img, rng, tpm, 25 * detail)
-    _wall_decor(img, rng, tpm, detail, coverage=0.4)
+    if not params.get("plain"):
+        scatter_marks(img, rng, tpm, 25 * detail)
+        _wall_decor(img, rng, tpm, detail, coverage=0.4, posters=params.get("posters", 1.0))
     _baseboard(img, rng, tpm)
     return img
 
@@ -335,7 +339,7 @@ def brick_wall(rng, W: int, H: int, tpm: float, detail: float, params: dict) -> 
     img[in_mortar] = np.asarray(params.get("mortar", (190, 185, 175)), np.float32)
     img = _to_u8(img)
     scatter_marks(img, rng, tpm, 10 * detail)
-    _wall_decor(img, rng, tpm, detail, coverage=0.2)
+    _wall_decor(img, rng, tpm, detail, coverage=0.2, posters=params.get("posters", 1.0))
     return img
 
 
@@ -345,7 +349,7 @@ def wallpaper(rng, W: int, H: int, tpm: float, detail: float, params: dict) -> n
     n = int(W * H / tpm**2 * 60 * detail)  # scattered, not tiled: no exact repeats
     random_shapes(img, rng, 0, 0, W, H, n, (0.01 * tpm, 0.04 * tpm), palette=motif)
     scatter_marks(img, rng, tpm, 10 * detail)
-    _wall_decor(img, rng, tpm, detail, coverage=0.3)
+    _wall_decor(img, rng, tpm, detail, coverage=0.3, posters=params.get("posters", 1.0))
     _baseboard(img, rng, tpm)
     return img
 
@@ -555,8 +559,10 @@ def carpet(rng, W: int, H: int, tpm: float, detail: float, params: dict) -> np.n
 
 
 def ceiling(rng, W: int, H: int, tpm: float, detail: float, params: dict) -> np.ndarray:
-    """Acoustic ceiling tiles: T-bar grid, fissured speckle, water stains."""
+    """Acoustic ceiling tiles: T-bar grid, fissured speckle, water stains; ``params["plain"]``: plain paint."""
     img = _to_u8(shaded_base(rng, H, W, params["colour"], tpm, variation=0.05, stain_m=0.5))
+    if params.get("plain"):
+        return img
     speck = fractal_noise(rng, H, W, 3.0, 2)
     img[speck > 2.0] = (img[speck > 2.0] * 0.6).astype(np.uint8)
     size = 0.6 * tpm
@@ -584,6 +590,20 @@ def concrete(rng, W: int, H: int, tpm: float, detail: float, params: dict) -> np
     return img
 
 
+def window(rng, W: int, H: int, tpm: float, detail: float, params: dict) -> np.ndarray:
+    """A window seen from inside: bright panes (rendered as emitters, see render.py) in a frame with mullions."""
+    img = _to_u8(shaded_base(rng, H, W, (236, 240, 245), tpm, variation=0.03, stain_m=0.5))
+    frame = _bgr_free(params.get("colour", (235, 235, 230)))
+    t = max(2, int(0.05 * tpm))
+    cv2.rectangle(img, (0, 0), (W - 1, H - 1), frame, t)
+    n_cols = max(1, int(round(W / (0.6 * tpm))))
+    for k in range(1, n_cols):
+        x = int(k * W / n_cols)
+        cv2.line(img, (x, 0), (x, H - 1), frame, max(1, t // 2))
+    cv2.line(img, (0, int(0.35 * H)), (W - 1, int(0.35 * H)), frame, max(1, t // 2))
+    return img
+
+
 MATERIALS = {
     "painted_wall": painted_wall,
     "brick_wall": brick_wall,
@@ -598,6 +618,7 @@ MATERIALS = {
     "carpet": carpet,
     "ceiling": ceiling,
     "concrete": concrete,
+    "window": window,
 }
 
 

@@ -18,7 +18,7 @@ reachable from every other through the doors.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -44,8 +44,9 @@ class Surface:
     material: str
     size_uv: tuple[float, float]
     params: dict
-    role: str  # "floor", "ceiling", "wall", "door", "furniture"
+    role: str  # "floor", "ceiling", "wall", "door", "furniture", "window"
     name: str
+    texture_of: int = -1  # >= 0: shares the texture of that (earlier) surface (config repeated_furniture)
 
 
 @dataclass
@@ -91,6 +92,21 @@ class Door:
 
 
 @dataclass
+class Window:
+    """A window pane on the inner face of a wall (config windows_per_room): daylight enters through it."""
+
+    room: int
+    centre: list[float]  # world, metres, on the wall's inner face
+    normal: list[float]  # unit, into the room
+    u_axis: list[float]  # unit, horizontal along the wall
+    half_size: list[float]  # half width (along u_axis) and half height, metres
+
+    @property
+    def area(self) -> float:
+        return 4.0 * self.half_size[0] * self.half_size[1]
+
+
+@dataclass
 class Footprint:
     """Oriented rectangle on the floor: centre (2,), half extents (2,), yaw in radians."""
 
@@ -125,6 +141,7 @@ class World:
     nav_origin: np.ndarray  # (2,) world xy of the centre of nav cell (0, 0)
     nav_clearance: np.ndarray  # (rows = y, cols = x) float32 metres to the nearest obstacle (0 inside)
     nav_room: np.ndarray  # (rows, cols) int16 room index of each cell, -1 outside rooms (door gaps: -2)
+    windows: list[Window] = field(default_factory=list)
 
     # -- navigation grid ----------------------------------------------------------------------
     def nav_cell(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -374,16 +391,28 @@ def _floor_material(rng) -> tuple[str, dict]:
     return kind, {"colour": hsv(rng.random(), rng.uniform(0.2, 0.5), rng.uniform(0.3, 0.6))}
 
 
+def _plain(cfg: SyntheticSceneConfig, difficulty_rng: np.random.Generator | None) -> bool:
+    """Is the next wall or ceiling plain paint (config plain_wall_fraction; its own random stream)?"""
+    return (difficulty_rng is not None and cfg.plain_wall_fraction > 0
+            and difficulty_rng.random() < cfg.plain_wall_fraction)
+
+
 def _build_room_shell(b: _MeshBuilder, cfg: SyntheticSceneConfig, rooms: list[Room], doors: list[Door],
-                      rng: np.random.Generator) -> None:
+                      rng: np.random.Generator, difficulty_rng: np.random.Generator | None = None) -> list[tuple]:
+    """Floors, ceilings, walls and door reveals. Returns the walls without a door opening as (room, wall origin,
+    u axis, inner normal, length), where windows may go."""
     H = cfg.room_height
+    free_walls = []
     for room in rooms:
         palette = _wall_palette(rng)
         floor_kind, floor_params = _floor_material(rng)
         w, d = room.size
         b.add_rect_surface(floor_kind, floor_params, "floor", f"room{room.index}.floor",
                            [*room.centre, 0.0], Z_AXIS, [1.0, 0, 0], w, d)
-        b.add_rect_surface("ceiling", {"colour": hsv(0.1, rng.uniform(0, 0.08), rng.uniform(0.85, 0.97))},
+        ceiling_params = {"colour": hsv(0.1, rng.uniform(0, 0.08), rng.uniform(0.85, 0.97))}
+        if _plain(cfg, difficulty_rng):
+            ceiling_params["plain"] = True
+        b.add_rect_surface("ceiling", ceiling_params,
                            "ceiling", f"room{room.index}.ceiling", [*room.centre, H], -Z_AXIS, [1.0, 0, 0], w, d)
         # Walls: inner faces, normal into the room; u = z x n so that u x v(=z) = n.
         for label, n, corner in (("south", (0, 1, 0), (room.x1, room.y0)), ("north", (0, -1, 0), (room.x0, room.y1)),
@@ -402,6 +431,10 @@ def _build_room_shell(b: _MeshBuilder, cfg: SyntheticSceneConfig, rooms: list[Ro
                                                                  rng.uniform(0.35, 0.7))}
             else:
                 material, params = "concrete", {"colour": hsv(0.1, rng.uniform(0, 0.1), rng.uniform(0.45, 0.7))}
+            if _plain(cfg, difficulty_rng):
+                material, params = "painted_wall", {**palette, "plain": True}
+            elif cfg.poster_density != 1.0:
+                params = {**params, "posters": float(cfg.poster_density)}
             sid = b.new_surface(material, (length, H), params, "wall", f"room{room.index}.wall_{label}")
             axis = 0 if n[0] != 0 else 1  # walls perpendicular to x have axis 0
             plane = origin[axis]
@@ -414,6 +447,8 @@ def _build_room_shell(b: _MeshBuilder, cfg: SyntheticSceneConfig, rooms: list[Ro
                 along = [(c - origin[1 - axis]) * u[1 - axis] for c in (door.lo, door.hi)]  # s = (p - o) . u
                 holes.append((min(along), max(along), door.height))
             holes.sort()
+            if not holes:
+                free_walls.append((room.index, origin, u, n, length))
             s = 0.0
             for h0, h1, dh in holes:
                 b.add_piece(sid, origin, u, Z_AXIS, (s, h0), (0.0, H))
@@ -439,6 +474,7 @@ def _build_room_shell(b: _MeshBuilder, cfg: SyntheticSceneConfig, rooms: list[Ro
             u_axis = np.zeros(3)
             u_axis[o] = 1.0
             b.add_rect_surface("wood", frame, "door", f"door{k}.{side}", c, n, u_axis, door.hi - door.lo, depth)
+    return free_walls
 
 
 # ----------------------------------------------------------------------------------------------
@@ -679,13 +715,16 @@ def _rooms_connected(grid: _NavGrid, clearance_m: float, rooms: list[Room], min_
 
 
 def _place_furniture(b: _MeshBuilder, cfg: SyntheticSceneConfig, rooms: list[Room], grid: _NavGrid,
-                     rng: np.random.Generator) -> list[dict]:
+                     rng: np.random.Generator, difficulty_rng: np.random.Generator | None = None) -> list[dict]:
     """Place 'furniture_per_room' pieces per room: wall pieces back to a wall, others free-standing.
 
     A piece is kept only if its footprint (plus 4 cm) is inside its room, clear of other pieces and of the
     zones in front of doors, and if all rooms stay connected with enough navigable floor.
     """
     placed: list[dict] = []
+    # config repeated_furniture: kind -> (piece seed, first surface, number of surfaces) of its first piece; a
+    # copy is built from the same seed (same size and layout) and shares that piece's textures
+    templates: dict[str, tuple[int, int, int]] = {}
     max_h = cfg.room_height - 0.45  # lights hang above every piece of furniture
     nav_clear = cfg.camera_clearance + 0.05
     # Wall sides: (coordinate range along the wall, position of the piece's centre, yaw turning the
@@ -702,6 +741,11 @@ def _place_furniture(b: _MeshBuilder, cfg: SyntheticSceneConfig, rooms: list[Roo
                 # Every builder draws the piece's dimensions first and returns them when called without a
                 # mesh builder: a dry run with the piece's seed tells the footprint before it is placed.
                 piece_seed = int(rng.integers(1 << 62))
+                copy_of = None
+                if (difficulty_rng is not None and cfg.repeated_furniture > 0 and kind in templates
+                        and difficulty_rng.random() < cfg.repeated_furniture):
+                    copy_of = templates[kind]
+                    piece_seed = copy_of[0]
                 w, d = builder(None, np.random.default_rng(piece_seed), name, None, 0.0, max_h, cfg.room_height)
                 if against_wall:
                     side = int(rng.integers(0, 4))
@@ -728,7 +772,14 @@ def _place_furniture(b: _MeshBuilder, cfg: SyntheticSceneConfig, rooms: list[Roo
                 if not _rooms_connected(grid, nav_clear, rooms, MIN_NAVIGABLE_FRACTION):
                     grid.occupied &= ~body
                     continue
+                first = len(b.surfaces)
                 builder(b, np.random.default_rng(piece_seed), name, np.asarray(xy, float), yaw, max_h, cfg.room_height)
+                count = len(b.surfaces) - first
+                if copy_of is not None and count == copy_of[2]:
+                    for k in range(count):
+                        b.surfaces[first + k].texture_of = copy_of[1] + k
+                elif kind not in templates:
+                    templates[kind] = (piece_seed, first, count)
                 placed.append({"name": name, "kind": kind, "room": room.index, "footprint": fp})
                 break
     return placed
@@ -739,19 +790,109 @@ def _place_furniture(b: _MeshBuilder, cfg: SyntheticSceneConfig, rooms: list[Roo
 # ----------------------------------------------------------------------------------------------
 
 
-def build_world(cfg: SyntheticSceneConfig, rng: np.random.Generator) -> World:
-    """Rooms, doors, furniture and the navigation grid for ``cfg`` (deterministic for ``rng``'s state)."""
+def _add_windows(b: _MeshBuilder, cfg: SyntheticSceneConfig, free_walls: list[tuple],
+                 rng: np.random.Generator) -> list[Window]:
+    """Up to ``windows_per_room`` window panes per room, on walls without a door, 2 mm in front of the wall (the
+    wall itself stays closed: daylight is computed through the pane's rectangle, see render.py)."""
+    windows = []
+    by_room: dict[int, list[tuple]] = {}
+    for wall in free_walls:
+        by_room.setdefault(wall[0], []).append(wall)
+    for room, walls in sorted(by_room.items()):
+        chosen = rng.permutation(len(walls))[:cfg.windows_per_room]
+        for k in chosen:
+            _, origin, u, n, length = walls[int(k)]
+            width = min(rng.uniform(0.9, 1.6), length - 0.6)
+            if width < 0.5:
+                continue
+            z0, z1 = 0.9, min(2.2, cfg.room_height - 0.25)
+            s = rng.uniform(0.3 + width / 2, length - 0.3 - width / 2)
+            centre = origin + s * u + 0.5 * (z0 + z1) * Z_AXIS
+            b.add_rect_surface("window", {}, "window", f"room{room}.window{len(windows)}", centre + 0.002 * n, n, u,
+                               width, z1 - z0)
+            windows.append(Window(room, [float(x) for x in centre], [float(x) for x in n], [float(x) for x in u],
+                                  [float(width / 2), float((z1 - z0) / 2)]))
+    return windows
+
+
+def build_world(cfg: SyntheticSceneConfig, rng: np.random.Generator,
+                difficulty_rng: np.random.Generator | None = None) -> World:
+    """Rooms, doors, furniture and the navigation grid for ``cfg`` (deterministic for ``rng``'s state).
+
+    ``difficulty_rng`` draws the texture and layout difficulties of the config (plain walls, repeated
+    furniture, windows) from a stream of its own, so that each of them changes nothing else."""
     rooms, doors = _layout_rooms(cfg, rng)
     b = _MeshBuilder()
-    _build_room_shell(b, cfg, rooms, doors, rng)
+    free_walls = _build_room_shell(b, cfg, rooms, doors, rng, difficulty_rng)
     grid = _NavGrid(rooms, doors, cfg.wall_thickness)
     if not _rooms_connected(grid, cfg.camera_clearance + 0.05, rooms, MIN_NAVIGABLE_FRACTION):
         raise WorldGenerationError("the empty rooms are not connected through their doors; increase door_width "
                                    f"({cfg.door_width}) relative to camera_clearance ({cfg.camera_clearance})")
-    furniture = _place_furniture(b, cfg, rooms, grid, rng)
+    furniture = _place_furniture(b, cfg, rooms, grid, rng, difficulty_rng)
+    # windows last: the surfaces before them (and their texture streams) are those of the scene without windows
+    windows = _add_windows(b, cfg, free_walls, difficulty_rng) if cfg.windows_per_room > 0 else []
     V, T, sid, origin, u, v, uv0 = b.arrays()
     normal = np.cross(u, v)
     return World(rooms=rooms, doors=doors, surfaces=b.surfaces, furniture=furniture, vertices=V, triangles=T,
                  tri_surface=sid, tri_origin=origin, tri_u=u, tri_v=v, tri_uv0=uv0, tri_normal=normal,
                  room_height=cfg.room_height, nav_origin=grid.origin.copy(), nav_clearance=grid.clearance(),
-                 nav_room=grid.room.copy())
+                 nav_room=grid.room.copy(), windows=windows)
+
+
+# ----------------------------------------------------------------------------------------------
+# Objects moved between sessions (config moved_objects_per_session)
+# ----------------------------------------------------------------------------------------------
+
+MOVABLE_KINDS = ("chair", "boxes", "table")
+
+
+def piece_triangles(world: World, name: str) -> np.ndarray:
+    """Triangle ids (T,) of the furniture piece ``name`` (its surfaces are named ``<name>.<part>``)."""
+    surfaces = np.array([s.name.startswith(name + ".") for s in world.surfaces])
+    return np.flatnonzero(surfaces[world.tri_surface])
+
+
+def moved_world(world: World, count: int, rng: np.random.Generator, camera_centres: np.ndarray,
+                min_camera_distance: float = 0.3) -> tuple[World, list[str]]:
+    """A copy of ``world`` with ``count`` free-standing pieces (chairs, boxes, tables) turned about their centre
+    by 20-70 degrees and shifted by up to 0.3 m: a session in which someone moved the furniture.
+
+    A move is kept only if the piece stays inside its room (5 cm from the walls), keeps 2 cm from every other
+    piece and ``min_camera_distance`` from every camera centre (N, 3) of the session. Returns the world and the
+    moved pieces' names (fewer than ``count`` if no valid move was found)."""
+    from sldstar.scene.synthetic.render import Raycaster  # render imports this module
+
+    candidates = [f for f in world.furniture if f["kind"] in MOVABLE_KINDS]
+    order = rng.permutation(len(candidates))
+    V, origin, u, v = world.vertices.copy(), world.tri_origin.copy(), world.tri_u.copy(), world.tri_v.copy()
+    moved: list[str] = []
+    floor = np.array([s.role == "floor" for s in world.surfaces])[world.tri_surface]
+    for k in order:
+        if len(moved) == count:
+            break
+        piece = candidates[int(k)]
+        tris = piece_triangles(world, piece["name"])
+        others = np.setdiff1d(np.flatnonzero(~floor), tris)
+        rest = Raycaster(V, world.triangles[others])
+        verts = np.unique(world.triangles[tris])
+        room = world.rooms[piece["room"]]
+        for _attempt in range(10):
+            angle = np.radians(rng.uniform(20.0, 70.0)) * rng.choice([-1.0, 1.0])
+            c, s_ = math.cos(angle), math.sin(angle)
+            Rz = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+            shift = np.append(rng.uniform(-0.3, 0.3, 2), 0.0)
+            pivot = np.append(piece["footprint"].centre, 0.0)
+            new_verts = (V[verts] - pivot) @ Rz.T + pivot + shift
+            if not np.all(room.contains(new_verts[:, :2], margin=0.05)):
+                continue
+            if np.min(rest.distance(new_verts)) < 0.02:
+                continue
+            moved_rc = Raycaster(np.asarray(new_verts), np.searchsorted(verts, world.triangles[tris]))
+            if len(camera_centres) and np.min(moved_rc.distance(camera_centres)) < min_camera_distance:
+                continue
+            V[verts] = new_verts
+            origin[tris] = (origin[tris] - pivot) @ Rz.T + pivot + shift
+            u[tris], v[tris] = u[tris] @ Rz.T, v[tris] @ Rz.T
+            moved.append(piece["name"])
+            break
+    return replace(world, vertices=V, tri_origin=origin, tri_u=u, tri_v=v, tri_normal=np.cross(u, v)), moved
