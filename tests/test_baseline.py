@@ -48,8 +48,16 @@ def small_scene(tmp_path_factory):
         return generate_scene(small_scene_config(), root, "small", progress=False)
 
 
-def test_baseline_recovers_the_generator_poses(small_scene, tmp_path, monkeypatch):
-    models = tmp_path / "models"
+@pytest.fixture(scope="module")
+def small_models(small_scene, tmp_path_factory):
+    """The models folder with the small scene's three baseline stages built once."""
+    models = tmp_path_factory.mktemp("models")
+    baseline.build_stages(small_scene, baseline_settings(), models, progress=False)
+    return models
+
+
+def test_baseline_recovers_the_generator_poses(small_scene, small_models, tmp_path, monkeypatch):
+    models = small_models
     metrics = baseline.evaluate_baseline(small_scene, baseline_settings(), models, tmp_path / "run", progress=False)
     assert set(LOCALIZATION_METRIC_KEYS) <= set(metrics)
     assert metrics["num_images"] == 4 and metrics["method"] == baseline.METHOD
@@ -96,9 +104,9 @@ def test_baseline_recovers_the_generator_poses(small_scene, tmp_path, monkeypatc
                           progress=False)
 
 
-def test_baseline_map_points_lie_where_the_generator_put_the_scene(small_scene, tmp_path):
+def test_baseline_map_points_lie_where_the_generator_put_the_scene(small_scene, small_models):
     """Every triangulated map point reprojects onto its keypoints in the true train poses."""
-    files, _ = baseline.build_stages(small_scene, baseline_settings(), tmp_path, progress=False)
+    files, _ = baseline.build_stages(small_scene, baseline_settings(), small_models, progress=False)
     fmap = baseline.load_feature_map(files["map"])
     ids = small_scene.split_indices("train")
     assert fmap.image_names == [small_scene.image_names[i] for i in ids]
@@ -144,3 +152,24 @@ def test_bag_of_words_retrieves_the_image_that_shares_the_descriptors():
     for k in range(6):
         assert index.query(images[k][:20], top_k=3)[0] == k
     assert len(index.query(images[0], top_k=10)) == 6
+
+
+def test_report_puts_baseline_rows_beside_ensemble_rows(tmp_path):
+    from sldstar.pipelines.report import collect, methods_table
+
+    runs = {"sld": {"recall_5cm_5deg": 0.5, "median_trans_err_cm": 4.0, "median_rot_err_deg": 1.0,
+                    "time_per_image_s": 0.3, "model_size_mb": 15.0},
+            "sift": {"method": baseline.METHOD, "recall_5cm_5deg": 1.0, "median_trans_err_cm": 0.1,
+                     "median_rot_err_deg": 0.02, "time_per_image_s": 2.0, "map_size_mb": 120.0}}
+    for name, metrics in runs.items():
+        run = tmp_path / name
+        (run / ".hydra").mkdir(parents=True)
+        (run / ".hydra" / "overrides.yaml").write_text("[]\n")
+        (run / ".hydra" / "config.yaml").write_text("scene:\n  name: synthetic\n")
+        (run / "metrics.json").write_text(json.dumps(metrics))
+    md, csv_text = methods_table(collect([tmp_path / "sld", tmp_path / "sift"]))
+    rows = [line.split(" | ") for line in md.splitlines()[2:]]
+    assert [r[0].strip("| ") for r in rows] == ["SLD*", baseline.METHOD]  # SLD* first within a scene
+    assert rows[0][-1].strip(" |") == "15" and rows[1][-1].strip(" |") == "120"  # size: weights vs map
+    assert rows[1][3] == "100.0"
+    assert csv_text.splitlines()[0].startswith("method,scene,job,recall_5cm_5deg")

@@ -647,6 +647,22 @@ def _sift_options(max_num_features: int, first_octave: int, num_threads: int) ->
     return extraction
 
 
+def _work_dir_with_pairs(work_dir: Path, names: list[str], R: np.ndarray, t: np.ndarray, num_neighbors: int,
+                         max_view_angle_deg: float) -> tuple[Path, Path, np.ndarray]:
+    """The pose-guided image pairs (:func:`select_image_pairs`) written to ``work_dir/pairs.txt``, and the path of
+    the work database with any left by an earlier run removed. Returns (database path, pairs path, pairs)."""
+    pairs = select_image_pairs(R, t, num_neighbors, max_view_angle_deg)
+    if len(pairs) == 0:
+        raise ValueError(f"no two cameras look within {max_view_angle_deg} deg of each other: nothing to match")
+    work_dir.mkdir(parents=True, exist_ok=True)
+    database_path = work_dir / "database.db"
+    for stale in (database_path, work_dir / "database.db-wal", work_dir / "database.db-shm"):
+        stale.unlink(missing_ok=True)  # never extend a database left by an earlier run
+    pairs_path = work_dir / "pairs.txt"
+    atomic_write_text(pairs_path, "".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
+    return database_path, pairs_path, pairs
+
+
 def _match_verify_triangulate(database_path: Path, image_dir: Path, names: list[str], R: np.ndarray, t: np.ndarray,
                               pairs_path: Path, work_dir: Path, threads: int, max_epipolar_error_px: float,
                               min_track_length: int, clock: _StepClock) -> pycolmap.Reconstruction:
@@ -737,16 +753,7 @@ def reconstruct_with_known_poses(
     if missing:
         raise SceneFormatError(image_dir / missing[0], f"missing image file ({len(missing)} of {n} images "
                                                        f"missing under {image_dir})")
-    pairs = select_image_pairs(R, t, num_neighbors, max_view_angle_deg)
-    if len(pairs) == 0:
-        raise ValueError(f"no two cameras look within {max_view_angle_deg} deg of each other: nothing to match")
-
-    work_dir.mkdir(parents=True, exist_ok=True)
-    database_path = work_dir / "database.db"
-    for stale in (database_path, work_dir / "database.db-wal", work_dir / "database.db-shm"):
-        stale.unlink(missing_ok=True)  # never extend a database left by an earlier run
-    pairs_path = work_dir / "pairs.txt"
-    atomic_write_text(pairs_path, "".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
+    database_path, pairs_path, pairs = _work_dir_with_pairs(work_dir, names, R, t, num_neighbors, max_view_angle_deg)
     threads = int(num_threads)
 
     with _colmap_log_level(2), tqdm(total=5, desc="SfM with known poses", disable=not progress) as bar:
@@ -843,16 +850,8 @@ def triangulate_feature_map(features_database: str | os.PathLike, image_dir: str
     n = len(names)
     R = _per_image("R", R, (3, 3), n, np.float64)
     t = _per_image("t", t, (3,), n, np.float64)
-    pairs = select_image_pairs(R, t, num_neighbors, max_view_angle_deg)
-    if len(pairs) == 0:
-        raise ValueError(f"no two cameras look within {max_view_angle_deg} deg of each other: nothing to match")
-    work_dir.mkdir(parents=True, exist_ok=True)
-    database_path = work_dir / "database.db"
-    for stale in (database_path, work_dir / "database.db-wal", work_dir / "database.db-shm"):
-        stale.unlink(missing_ok=True)  # never extend a database left by an earlier run
+    database_path, pairs_path, pairs = _work_dir_with_pairs(work_dir, names, R, t, num_neighbors, max_view_angle_deg)
     shutil.copyfile(features_database, database_path)
-    pairs_path = work_dir / "pairs.txt"
-    atomic_write_text(pairs_path, "".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
     with _colmap_log_level(2), tqdm(total=3, desc="map: match + triangulate", disable=not progress) as bar:
         clock = _StepClock(bar)
         rec = _match_verify_triangulate(database_path, Path(image_dir), names, R, t, pairs_path, work_dir,
