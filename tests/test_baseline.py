@@ -171,5 +171,5 @@ def test_report_puts_baseline_rows_beside_ensemble_rows(tmp_path):
     rows = [line.split(" | ") for line in md.splitlines()[2:]]
     assert [r[0].strip("| ") for r in rows] == ["SLD*", baseline.METHOD]  # SLD* first within a scene
     assert rows[0][-1].strip(" |") == "15" and rows[1][-1].strip(" |") == "120"  # size: weights vs map
-    assert rows[1][3] == "100.0"
+    assert rows[1][3] == "100.0" and rows[0][-2].strip() == "–"  # no CPU time measured for the ensemble
     assert csv_text.splitlines()[0].startswith("method,scene,job,recall_5cm_5deg")

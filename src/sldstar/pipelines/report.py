@@ -192,7 +192,9 @@ def _cell(job: Job, key: str, scale: float) -> str:
 ENSEMBLE_METHOD = "SLD*"
 METHOD_COLUMNS = [("recall_5cm_5deg", "5cm/5° (%)", 100.0), ("median_trans_err_cm", "med. trans (cm)", 1.0),
                   ("median_rot_err_deg", "med. rot (°)", 1.0), ("time_per_image_s", "time/img (s)", 1.0),
-                  ("size_mb", "map size (MB)", 1.0)]
+                  # CPU seconds per query where the localizer measures them (the baseline): wall time on a shared
+                  # machine says more about the other jobs than about the method
+                  ("cpu_time_per_image_s", "CPU/img (s)", 1.0), ("size_mb", "map size (MB)", 1.0)]
 
 
 def method_of(job: Job) -> str:
