@@ -34,7 +34,7 @@ from omegaconf import DictConfig
 
 from sldstar.evaluation.metrics import localization_metrics, pose_errors
 from sldstar.io_utils import atomic_path, config_hash
-from sldstar.pipelines.artifacts import fingerprint, plain_config, run_stage
+from sldstar.pipelines.artifacts import DIGESTS_FILE, FileDigests, plain_config, run_stage
 from sldstar.pipelines.localize import metrics_table, write_evaluation
 from sldstar.pipelines.prepare import ensure_scene
 from sldstar.pipelines.tracking import hydra_run_dir, make_logger
@@ -61,12 +61,15 @@ def baseline_dir(models_dir, scene: Indoor6Scene) -> Path:
     return Path(models_dir) / scene.name / METHOD
 
 
-def _train_identity(scene: Indoor6Scene) -> dict:
-    """What the map depends on in the scene: its folder and the train images and poses (name, size, mtime)."""
+def _train_identity(scene: Indoor6Scene, digests: FileDigests) -> dict:
+    """What the map depends on in the scene: its folder and the contents of the train images and poses (a
+    regenerated scene with the same train images keeps its map)."""
     ids = scene.split_indices("train")
     files = [scene.image_path(scene.image_names[i]) for i in ids]
     files += [p.with_name(p.name.replace(".color.jpg", ".pose.txt")) for p in files]
-    return {"scene": str(scene.scene_dir), "train_files": config_hash({"files": fingerprint(files)})}
+    fingerprint = digests.fingerprint(files)
+    digests.save()
+    return {"scene": str(scene.scene_dir), "train_files": config_hash({"files": fingerprint})}
 
 
 def save_feature_map(fmap: FeatureMap, path: Path) -> None:
@@ -91,8 +94,9 @@ def build_stages(scene: Indoor6Scene, cfg, models_dir, progress: bool = True) ->
     K = np.stack([f.K for f in frames])
     R, t = scene.poses(ids)
     threads = int(cfg["num_threads"])
+    digests = FileDigests(scene.scene_dir / DIGESTS_FILE)
 
-    key_features = {"stage": "features", **_train_identity(scene), "features": cfg["features"]}
+    key_features = {"stage": "features", **_train_identity(scene, digests), "features": cfg["features"]}
     features_db = out / f"features-{config_hash(key_features)}.db"
     run_stage("baseline.features", [features_db], key_features, lambda: extract_sift_database(
         scene.images_dir, names, K, np.array([f.width for f in frames]), np.array([f.height for f in frames]),
