@@ -10,7 +10,8 @@ generator:
   # light
   windows_per_room: 1            # daylight: sun patches and hard shadows that move between sessions
   lamps_off_probability: 0.5     # training / validation sessions with every ceiling lamp off
-  test_light_scale: 0.15         # the test session is a dim evening session (no daylight)
+  test_light_scale: 0.05         # the test session is a dim evening session (no daylight); measured: 0.15 -> 0.875 / 0.95
+                                 # recall at 5 cm / 5 deg on seeds 0 / 1, 0.07 -> 0.80 / 0.90, 0.05 -> 0.55 / 0.80 (docs/baseline.md)
   # camera
   auto_exposure: true
   sensor_photons: 2000           # Poisson-Gaussian noise, growing as the light falls
