@@ -16,6 +16,7 @@ import shutil
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,7 @@ import pytest
 from conftest import CONF, compose_config
 
 from sldstar.io_utils import ArtifactError
+from sldstar.models.lightning_module import LandmarkDetectorModule
 from sldstar.scene.indoor6 import SceneFormatError
 
 STAGES = {"landmarks", "mesh", "visibility:mesh", "visibility:sfm_depth", "label_quality"}
@@ -318,8 +320,18 @@ def test_resuming_from_best_gives_the_uninterrupted_weights(tiny_prepared, tmp_p
     monkeypatch.chdir(tmp_path)
     whole = _training(root, tmp_path / "whole", epochs=2)
     run(whole)
-    cut = _training(root, tmp_path / "cut", "trainer.max_time=00:00:00:01", epochs=2)  # stops after epoch 1
-    run(cut)
+    cut = _training(root, tmp_path / "cut", "trainer.max_time=00:00:00:01", epochs=2)
+    # Each of the two steps of an epoch takes 0.6 s, so the 1 s guard stops the run after epoch 1 on any machine
+    # (on a fast one the two tiny epochs would otherwise end inside the guard).
+    step = LandmarkDetectorModule.training_step
+
+    def slow_step(self, batch, batch_idx):
+        time.sleep(0.6)
+        return step(self, batch, batch_idx)
+
+    with monkeypatch.context() as slowed:
+        slowed.setattr(LandmarkDetectorModule, "training_step", slow_step)
+        run(cut)
     member = ensemble_dir(cut, prepare_from_config(cut)) / "member_0"
     assert json.loads((member / "done.json").read_text())["epochs"] == 1
     _truncate(member / "last.ckpt")
@@ -509,20 +521,25 @@ def test_an_empty_train_split_names_the_split_file(visibility, tiny_prepared, tm
         _prepare(root, caplog, f"visibility={visibility}")
 
 
-def test_half_size_depth_maps_are_sampled_to_scale_and_sfm_depth_names_the_file(tiny_prepared, tmp_path, caplog):
+def test_half_size_depth_maps_are_resampled_and_a_rotated_one_is_named(tiny_prepared, tmp_path, caplog):
+    """Half-resolution depth maps (a depth network's output) are resampled to their images for both label
+    sources; a map at another aspect ratio (rotated) stops prepare naming the file and both sizes."""
     from sldstar.scene.indoor6 import read_depth, write_depth
 
     root = _copy_scene(tiny_prepared, tmp_path)
     scene = _scene_of(root)
-    for path in sorted(scene.depth_dir.glob("*.npy")):
+    depth_files = sorted(scene.depth_dir.glob("*.npy"))
+    for path in depth_files:
         write_depth(path, read_depth(path)[::2, ::2])
-    with pytest.raises(SceneFormatError) as err:
+    prepared, _ = _prepare(root, caplog)
+    assert prepared.mesh_path.exists() and prepared.visibility("mesh").any()
+    assert prepared.visibility("sfm_depth").any()
+    rotated = depth_files[0]
+    write_depth(rotated, read_depth(rotated).T.copy())
+    with pytest.raises((SceneFormatError, ValueError)) as err:
         _prepare(root, caplog)
     message = str(err.value)
-    assert "depth/image-" in message and ".color.npy" in message, message
-    assert "(60, 80)" in message and "(120, 160)" in message and "is 160x120 pixels" in message
-    prepared, _ = _prepare(root, caplog, "prepare.sources=[mesh]")  # the mesh labels take them as they are
-    assert prepared.mesh_path.exists() and prepared.visibility("mesh").any()
+    assert rotated.name in message and "60x80" in message and "160x120" in message, message
 
 
 def test_a_landmark_count_line_smaller_than_its_rows_names_the_landmark_file(tiny_prepared, tmp_path, caplog):
