@@ -8,7 +8,7 @@ defaults:
   - override /scene: synthetic
   - override /ensemble: 150x2
   - override /trainer: cpu
-  - override /loss: focal     # trains from scratch far faster than the official MSE (README, "Training on a CPU")
+  - override /loss: focal     # the official summed MSE, ImageNet weights and all, detects 0.4 % of val landmarks after 300 steps (docs/cpu_training.md)
 scene:
   image_downsample: 1        # 640x360 -> 640x352
 backbone:
@@ -21,9 +21,13 @@ trainer:
 # Chosen on the val session for these CPU-trained focal detectors (README, "Training on a CPU"): val recall at
 # 5 cm / 5 deg 67.5 % against 2.5 % with the solver group's paper values (17-cell window, 4 px RANSAC threshold).
 solver:
+  detection_method: quadratic  # log-odds parabola vertex: 1.71 px against 1.94 for the 5-cell window (val, same member)
   window: 5
   ransac_threshold_px: 8
 data:
+  # heatmap Gaussian of 1 cell (8 px) instead of the official 2.5: sharper peaks, measured on val (one member,
+  # 16 epochs): median angular error 0.24 deg against 0.29, sub-pixel error 1.7 px against 2.1 (docs/cpu_training.md)
+  sigma: 1.0
   patch_size: 64
   batch_size: 4
   num_workers: 1
