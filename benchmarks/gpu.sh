@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU rows of the README's "Speed" section and of docs/speed.md in one run, for a machine with a CUDA GPU (and
+# The GPU rows of benchmarks/README.md and of docs/speed.md in one run, for a machine with a CUDA GPU (and
 # this project installed: pip install -e ".[dev]", which includes the deploy extra). Tables go to stdout and to $OUT
 # (default benchmarks/out/, gitignored).
 #

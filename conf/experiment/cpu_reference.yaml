@@ -2,7 +2,7 @@
 # The configuration whose accuracy we track on CPU: the quickstart's setup (640x352, 300 landmarks as 150 x 2,
 # 64 px patches, the cheaper stride surgery, the focal loss) trained for 30 epochs, about an hour on 2 cores.
 # With the official summed MSE a detector trained from scratch here still predicts all-zero heatmaps after 660
-# steps; with the focal loss it detects landmarks after 60 (README, "Training on a CPU").
+# steps; with the focal loss it detects landmarks after 60 (docs/cpu_training.md).
 defaults:
   - quickstart
 optim:

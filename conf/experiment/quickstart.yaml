@@ -8,17 +8,17 @@ defaults:
   - override /scene: synthetic
   - override /ensemble: 150x2
   - override /trainer: cpu
-  - override /loss: focal     # trains from scratch far faster than the official MSE (README, "Training on a CPU")
+  - override /loss: focal     # trains from scratch far faster than the official MSE (docs/cpu_training.md)
 scene:
   image_downsample: 1        # 640x360 -> 640x352
 backbone:
   stride_mode: surgery_late  # same parameters as the official surgery, 35 % fewer multiply-adds
 trainer:
   max_epochs: 8
-  # float32: at 32 patches of 64 px bf16-mixed measures no faster here (bench_training, README "Speed"), and every
+  # float32: at 32 patches of 64 px bf16-mixed measures no faster here (bench_training, benchmarks/README.md), and every
   # accuracy figure of the CPU experiments was measured in float32
   precision: 32-true
-# Chosen on the val session for these CPU-trained focal detectors (README, "Training on a CPU"): val recall at
+# Chosen on the val session for these CPU-trained focal detectors (docs/cpu_training.md): val recall at
 # 5 cm / 5 deg 67.5 % against 2.5 % with the solver group's paper values (17-cell window, 4 px RANSAC threshold).
 solver:
   window: 5

@@ -96,7 +96,7 @@ class LandmarkDetectorModule(L.LightningModule):
         ``focal``: CenterNet's penalty-reduced focal loss on heatmaps in (0, 1) (a sigmoid output): positives are
         the target peak cells (value exactly 1), negatives every other cell, down-weighted by (1 - target)^4 near
         a peak; normalised by the number of positives. Not official; it trains from scratch much faster because
-        the few positive cells are not drowned by the thousands of empty maps (see README, "Training on a CPU").
+        the few positive cells are not drowned by the thousands of empty maps (see docs/cpu_training.md).
         ``quality_focal``: the quality focal loss of Generalized Focal Loss (Li et al., NeurIPS 2020) with the
         Gaussian target as a soft label, ``|y - p|^beta * BCE(p, y)`` over every cell, normalised by the number of
         peaks. Its optimum is p = y at every cell, so the output keeps the Gaussian's shape and the weighted mean
