@@ -150,8 +150,8 @@ def test_every_metric_key_is_documented():
 
 
 def test_detection_metrics_split_the_detections_by_what_their_landmark_truly_is():
-    """Visible, occluded (in view but hidden) and out of view: shares of all detections, and the pixel error of the
-    visible ones alone."""
+    """Visible, occluded (in view but hidden) and out of view: shares of all detections, the pixel error of the
+    visible and of the occluded ones, the angular error of the out-of-view ones."""
     from sldstar.evaluation.metrics import detection_metrics
 
     K = np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])
@@ -164,5 +164,8 @@ def test_detection_metrics_split_the_detections_by_what_their_landmark_truly_is(
     assert m["visible_share_of_detections"] == 0.5
     assert m["occluded_share_of_detections"] == 0.25 and m["out_of_view_share_of_detections"] == 0.25
     assert m["median_pixel_err_visible_px"] == 2.0 and m["median_pixel_err_px"] == 16.5
+    assert m["median_pixel_err_occluded_px"] == 40.0
+    assert m["median_angular_err_out_of_view_deg"] == pytest.approx(np.degrees(np.arctan(30.0 / 100.0)))
     plain = detection_metrics(det, gt, cam, np.repeat(K[None], 4, 0), np.arange(4), np.array([4]))
     assert np.isnan(plain["visible_share_of_detections"]) and np.isnan(plain["occluded_share_of_detections"])
+    assert np.isnan(plain["median_pixel_err_occluded_px"]) and np.isnan(plain["median_angular_err_out_of_view_deg"])

@@ -38,6 +38,10 @@ occluded_share_of_detections   fraction whose landmark projects into the image b
 out_of_view_share_of_detections  fraction whose landmark projects outside the image or lies behind the camera
 median_pixel_err_visible_px    median pixel error over the detections of truly visible landmarks
 median_angular_err_visible_deg the same, angular
+median_pixel_err_occluded_px   median pixel error over the detections of occluded landmarks: small means the
+                               detector fires where the hidden landmark projects, a match PnP can still use
+median_angular_err_out_of_view_deg  median angular error over the detections of landmarks out of view (a
+                               few degrees: just outside the border; tens: fired on something else)
 =============================  ===========================================================================
 
 Medians over an empty set are NaN.
@@ -68,7 +72,8 @@ DETECTION_METRIC_KEYS = (
     "median_pixel_err_px", "median_angular_err_deg", "median_pixel_err_px_first100",
     "median_angular_err_deg_first100", "num_detections", "detections_per_image", "visible_share_of_detections",
     "occluded_share_of_detections", "out_of_view_share_of_detections",
-    "median_pixel_err_visible_px", "median_angular_err_visible_deg")
+    "median_pixel_err_visible_px", "median_angular_err_visible_deg", "median_pixel_err_occluded_px",
+    "median_angular_err_out_of_view_deg")
 METRIC_KEYS = LOCALIZATION_METRIC_KEYS + DETECTION_METRIC_KEYS
 # Paper Table 1 reports the angular error of the first 100 landmarks separately.
 FIRST_LANDMARKS = 100
@@ -208,6 +213,7 @@ def detection_metrics(uv_det_D2, landmark_uv_gt_D2, landmark_cam_D3, K, landmark
                                 f"{len(pixel)} detections, got shape {counts.shape}, sum {counts.sum()}")
     first = ids < FIRST_LANDMARKS
     share = occluded = out_of_view = visible_pixel = visible_angular = float("nan")
+    occluded_pixel = out_of_view_angular = float("nan")
     if truly_visible_D is not None:
         visible = np.asarray(truly_visible_D, dtype=bool)
         if visible.shape != pixel.shape:
@@ -220,6 +226,8 @@ def detection_metrics(uv_det_D2, landmark_uv_gt_D2, landmark_cam_D3, K, landmark
                 raise MetricsInputError(f"in_view must have shape {pixel.shape}, got {in_view.shape}")
             occluded = float((in_view & ~visible).mean())
             out_of_view = float((~in_view).mean())
+            occluded_pixel = _median(pixel[in_view & ~visible])
+            out_of_view_angular = _median(angular[~in_view])
     return {
         "median_pixel_err_px": _median(pixel),
         "median_angular_err_deg": _median(angular),
@@ -232,4 +240,6 @@ def detection_metrics(uv_det_D2, landmark_uv_gt_D2, landmark_cam_D3, K, landmark
         "out_of_view_share_of_detections": out_of_view,
         "median_pixel_err_visible_px": visible_pixel,
         "median_angular_err_visible_deg": visible_angular,
+        "median_pixel_err_occluded_px": occluded_pixel,
+        "median_angular_err_out_of_view_deg": out_of_view_angular,
     }
