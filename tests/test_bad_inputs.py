@@ -410,6 +410,8 @@ def test_a_bad_config_value_is_named_before_any_work(override, tiny_overrides, t
     monkeypatch.setattr(train, "prepare_from_config", no_work)
     monkeypatch.chdir(tmp_path)
     extra = ["loss=mse"] if override.startswith("optim.loss") else []
+    if override.startswith("solver.window"):  # the window methods read it; the experiments' quadratic peaks do not
+        extra.append("solver.detection_method=window")
     cfg = compose_config("train", [*tiny_overrides, "ensemble=20x2", *extra, override])
     with pytest.raises(ConfigError) as err:
         train.run(cfg)

@@ -8,6 +8,7 @@ defaults:
 data:
   positives: 8           # main's Indoor6Patches: 8 positive + 8 random patches per item (3dv24: 4 + 4)
   randoms: 8             # patch size 24 * ds = 96 px and sigma 20 / ds = 5 cells: the data group's defaults at ds 4
+  sigma: null            # 20 / ds, whatever Gaussian the experiment gives SLD*
 solver:
   detection_threshold: 0.1          # raw peak > 0.1 (after clipping negatives)
   detection_method: square_window   # compute_2d3d: P = min(1 + 2 * distance to the nearest border, 1 + 64 // ds)

@@ -428,7 +428,7 @@ def _logger(c: _Checker, logger) -> None:
 
 def _solver(c: _Checker, solver) -> None:
     # torch / Lightning / timm: imported inside the check (see the note at the top)
-    from sldstar.localization.detections import DETECTION_METHODS
+    from sldstar.localization.detections import DETECTION_METHODS, WINDOW_METHODS
     from sldstar.localization.solver import SolverConfig
 
     solver = solver if isinstance(solver, dict) else {}
@@ -436,7 +436,8 @@ def _solver(c: _Checker, solver) -> None:
                  "window": integer(1)}
     c.dataclass("solver", SolverConfig, solver, extra=detection)
     window = solver.get("window")
-    if solver.get("detection_method", "window") == "window" and _is_int(window) and window % 2 == 0:
+    # only the window methods read the window (the CPU experiments' quadratic peaks do not)
+    if solver.get("detection_method", "window") in WINDOW_METHODS and _is_int(window) and window % 2 == 0:
         c.add("solver.window", window, "an odd number of heatmap cells (the window is centred on the peak)")
 
 
