@@ -24,11 +24,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 os.environ.setdefault("WANDB_MODE", "offline")
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # one pytest-xdist worker per core (pyproject's addopts): one thread each, or the workers fight over the cores
+    os.environ["OMP_NUM_THREADS"] = "1"
+    torch.set_num_threads(1)
 
 #: Training overrides of the shared tiny ensemble: one epoch of two steps of 2 patches of 32 px per member (seconds
 #: on a CPU), one validation image, the scene at full size (160 x 120), and detection threshold 0, so that the barely

@@ -309,6 +309,7 @@ def test_a_checkpoint_changed_after_done_json_is_not_reused(member_copy, caplog)
     assert "not the checkpoint done.json vouches for" in _warnings(caplog)
 
 
+@pytest.mark.slow  # trains two members of two epochs
 def test_resuming_from_best_gives_the_uninterrupted_weights(tiny_prepared, tmp_path, monkeypatch):
     """The recovery of a bad last.ckpt resumes from best.ckpt (saved at validation end): the weights must be those
     of a run never interrupted."""

@@ -56,6 +56,7 @@ def small_models(small_scene, tmp_path_factory):
     return models
 
 
+@pytest.mark.slow  # SIFT mapping and localization of a scene
 def test_baseline_recovers_the_generator_poses(small_scene, small_models, tmp_path, monkeypatch):
     models = small_models
     metrics = baseline.evaluate_baseline(small_scene, baseline_settings(), models, tmp_path / "run", progress=False)
@@ -104,6 +105,7 @@ def test_baseline_recovers_the_generator_poses(small_scene, small_models, tmp_pa
                           progress=False)
 
 
+@pytest.mark.slow  # SIFT mapping of a scene
 def test_baseline_map_points_lie_where_the_generator_put_the_scene(small_scene, small_models):
     """Every triangulated map point reprojects onto its keypoints in the true train poses."""
     files, _ = baseline.build_stages(small_scene, baseline_settings(), small_models, progress=False)

@@ -55,6 +55,7 @@ def test_official_settings_are_the_official_solver_group():
     assert official_3dv24_settings().solver_group() == OmegaConf.to_container(official)
 
 
+@pytest.mark.slow  # imports and evaluates a release
 def test_a_released_experiment_imports_and_localizes(tiny_prepared, tmp_path, monkeypatch):
     from sldstar.pipelines.localize import run
 

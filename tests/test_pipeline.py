@@ -207,6 +207,7 @@ def _weights(checkpoint):
     return torch.load(checkpoint, map_location="cpu", weights_only=False)["state_dict"]
 
 
+@pytest.mark.slow  # trains a member alone
 def test_a_member_does_not_depend_on_what_was_trained_before_it(tiny_prepared, tiny_ensemble, tiny_overrides,
                                                                  tmp_path, monkeypatch):
     """Member 1 trained after member 0 in one process (the shared ensemble) is the network an ``ensemble.member=1``
@@ -230,6 +231,7 @@ def test_a_member_does_not_depend_on_what_was_trained_before_it(tiny_prepared, t
         torch.testing.assert_close(value, trained_alone[name], msg=name)
 
 
+@pytest.mark.slow  # trains an ensemble
 def test_a_finished_member_with_an_equal_key_is_copied_not_trained(tiny_prepared, tiny_ensemble, tiny_overrides,
                                                                    tmp_path, monkeypatch):
     """The default partition's contiguous blocks: 20x3 shares members 0 and 1 with 20x2 (the shared ensemble, copied
@@ -396,6 +398,7 @@ def test_sld_baseline_trains_and_localizes(tiny_overrides, tiny_prepared, tmp_pa
     assert metrics["recall_5cm_5deg"] == recall and metrics["num_landmarks"] == 20
 
 
+@pytest.mark.slow  # trains and evaluates a 1/4 network
 def test_public_sld_trains_and_localizes_with_its_recipe(tiny_overrides, tiny_prepared, tmp_path, monkeypatch):
     """architecture=sld_public: 1/4 heatmaps and targets, 8 + 8 patches, and main's inference (square window,
     peak > 0.1, weights v, 10 official RANSAC iterations) recorded with the run."""
@@ -431,6 +434,7 @@ def test_a_source_has_the_same_labels_whichever_job_computes_it(tiny_prepared, t
     assert mesh_job.visibility_paths["sfm_depth"] == sfm_depth_job.visibility_paths["sfm_depth"]
 
 
+@pytest.mark.slow  # trains a member
 def test_validation_detection_settings_are_in_the_key_so_another_window_trains_anew(tiny_prepared, tiny_ensemble,
                                                                                      tiny_overrides, tmp_path,
                                                                                      monkeypatch):

@@ -38,6 +38,7 @@ def _poses(path: Path) -> np.ndarray:
     return np.loadtxt(path, usecols=range(1, 13), ndmin=2)
 
 
+@pytest.mark.slow  # exports every member to each runtime
 @pytest.mark.parametrize("runtime", ["onnxruntime", "openvino"])
 def test_exported_float32_gives_the_pytorch_detections_and_poses(tiny_ensemble, tmp_path, runtime):
     torch_ens = Ensemble.from_dir(tiny_ensemble)
@@ -63,6 +64,7 @@ def test_exported_float32_gives_the_pytorch_detections_and_poses(tiny_ensemble, 
     np.testing.assert_allclose(ref_poses[:, 5:], got[:, 5:], atol=1e-3)  # and the same poses
 
 
+@pytest.mark.slow  # exports and quantises every member
 @pytest.mark.parametrize(("runtime", "precision"), [("openvino", "bfloat16"), ("onnxruntime", "int8"),
                                                     ("openvino", "int8"), ("torch", "bfloat16")])
 def test_low_precision_stays_close_to_float32(tiny_ensemble, runtime, precision):
@@ -79,6 +81,7 @@ def test_low_precision_stays_close_to_float32(tiny_ensemble, runtime, precision)
             assert corr > 0.95, f"{runtime} {precision}: heatmaps correlate {corr:.3f} with float32"
 
 
+@pytest.mark.slow  # exports every member twice
 def test_each_member_is_exported_once_and_again_when_its_checkpoint_changes(tiny_ensemble, tmp_path):
     import shutil
 

@@ -103,6 +103,7 @@ def test_one_training_step_trains_every_head(tiny_prepared, tiny_overrides, tmp_
         assert all(g is not None and float(g.abs().sum()) > 0 for g in grads), f"head {k} got no gradient"
 
 
+@pytest.mark.slow  # exports a network to ONNX
 def test_a_shared_network_exports_like_a_member(shared_trained):
     pytest.importorskip("onnxruntime", reason="the exported runtimes need the deploy extra")
     pytest.importorskip("onnxscript", reason="torch.onnx.export needs onnxscript (deploy extra)")
