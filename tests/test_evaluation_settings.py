@@ -112,7 +112,13 @@ def test_localize_on_a_trained_run_reproduces_its_metrics(trained, tmp_path, mon
     assert set(again) == set(written)
     for key in sorted(set(written) - set(UNREPEATABLE)):
         assert again[key] == pytest.approx(written[key], nan_ok=True), key
-    assert (tmp_path / "poses.txt").read_text() == (run_dir / "poses.txt").read_text()
+    # the same images, successes, detection and inlier counts; poses equal up to the float noise of the refinement
+    # (its BLAS sums depend on the threads it runs with)
+    ours, theirs = (np.genfromtxt(p / "poses.txt", dtype=None, encoding=None) for p in (tmp_path, run_dir))
+    assert [tuple(r)[:2] + tuple(r)[4:6] for r in ours] == [tuple(r)[:2] + tuple(r)[4:6] for r in theirs]
+    numbers = [f for f in ours.dtype.names if f not in ours.dtype.names[:2] + ours.dtype.names[4:6]]
+    for f in numbers:
+        np.testing.assert_allclose(ours[f], theirs[f], rtol=1e-5, atol=2e-4, err_msg=f)  # errors have 4 decimals
     # the localize output is a run folder of its own: evaluating it again gives the same settings
     assert resolve_settings(tmp_path) == resolve_settings(run_dir) == EvaluationSettings.from_train_config(cfg)
 

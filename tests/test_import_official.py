@@ -120,6 +120,7 @@ def official_like_member(tiny_prepared, tiny_overrides, tmp_path_factory):
     return find_ensemble_dir(run_dir)
 
 
+@pytest.mark.slow  # trains a member
 def test_our_member_round_trips_through_the_official_layout(official_like_member, tmp_path):
     experiment_dir = export_official(official_like_member, tmp_path, "ours")
     parts = read_experiment_file(tmp_path / "ours.txt")

@@ -151,6 +151,7 @@ def test_peak_check_reads_a_member_checkpoint_alone(tiny_ensemble):
     assert set(offsets.landmark_id) <= set(range(40)) and len(np.unique(offsets.frame)) <= 3
 
 
+@pytest.mark.slow  # evaluates the ensemble twice
 def test_batched_inference_gives_the_same_poses(tiny_ensemble, tmp_path):
     from sldstar.pipelines.localize import evaluate_ensemble, find_ensemble_dir
 

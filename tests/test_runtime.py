@@ -108,6 +108,7 @@ def test_each_member_is_exported_once_and_again_when_its_checkpoint_changes(tiny
         assert float((torch_ens.heatmaps(x)[1] - exported.heatmaps(x)[1]).abs().max()) < 1e-4
 
 
+@pytest.mark.slow  # exports every member
 def test_the_localizer_runs_an_exported_runtime(tiny_ensemble):
     from PIL import Image
 
@@ -125,6 +126,7 @@ def test_the_localizer_runs_an_exported_runtime(tiny_ensemble):
     assert results[0].success == results[1].success
 
 
+@pytest.mark.slow  # exports every member (module fixture)
 def test_bad_runtime_settings_fail_clearly(tiny_ensemble):
     with pytest.raises(RuntimeConfigError, match=r"runtime='tensorrt': expected one of"):
         Ensemble.from_dir(tiny_ensemble, runtime="tensorrt")

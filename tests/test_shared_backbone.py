@@ -59,6 +59,7 @@ def shared_trained(tiny_prepared, tiny_overrides, tmp_path_factory):
     return cfg, recall, run_dir, ens
 
 
+@pytest.mark.slow  # trains a shared ensemble
 def test_a_shared_ensemble_is_one_network_over_all_parts(shared_trained):
     from sldstar.landmarks.partition import partition_landmarks
     from sldstar.localization.ensemble import Ensemble
