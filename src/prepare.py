@@ -3,6 +3,10 @@
 import hydra
 from omegaconf import DictConfig
 
+from sldstar.pipelines.job_dirs import register_resolvers
+
+register_resolvers()  # before Hydra composes the config: conf/hydra/default.yaml names sweep folders with it
+
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="prepare")
 def main(cfg: DictConfig):

@@ -28,7 +28,10 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
 
+from sldstar.pipelines.job_dirs import register_resolvers
+
 CONF = Path(__file__).resolve().parents[1] / "conf"
+register_resolvers()  # as the entry scripts do: conf/hydra/default.yaml names sweep folders with it
 os.environ.setdefault("WANDB_MODE", "offline")
 if os.environ.get("PYTEST_XDIST_WORKER"):
     # one pytest-xdist worker per core (pyproject's addopts): one thread each, or the workers fight over the cores

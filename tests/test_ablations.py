@@ -135,3 +135,17 @@ def test_every_entry_point_has_the_shared_run_and_sweep_folders(entry, overrides
     assert {"ensemble.member", "logger", "logger.save_dir", "logger.experiment", "logger.tracking_uri",
             "trainer.enable_progress_bar", "paths.data_dir", "paths.models_dir", "paths.cache_dir",
             "run_dir"} <= set(hydra.job.config.override_dirname.exclude_keys)
+
+
+def test_a_sweep_job_folder_name_fits_a_file_system_and_stays_unique():
+    from sldstar.pipelines.job_dirs import MAX_JOB_DIR_NAME, job_dir_name
+
+    assert job_dir_name(3, "partition=kmeans") == "3_partition=kmeans"
+    long = ",".join(f"data.key_{i}=value_{i}" for i in range(30))
+    a, b = job_dir_name(0, long + ",solver.weight_exponent=0"), job_dir_name(0, long + ",solver.weight_exponent=1")
+    assert len(a.encode()) <= MAX_JOB_DIR_NAME and len(b.encode()) <= MAX_JOB_DIR_NAME and a != b
+    assert a.startswith("0_data.key_0=value_0,")
+    # the Hydra block of every entry point names its sweep folders with it
+    subdir = OmegaConf.to_container(OmegaConf.load(CONF / "hydra" / "default.yaml"))["sweep"]["subdir"]
+    job = OmegaConf.create({"hydra": {"job": {"num": 7, "override_dirname": long}, "sweep": {"subdir": subdir}}})
+    assert job.hydra.sweep.subdir == job_dir_name(7, long) != f"7_{long}"

@@ -14,4 +14,5 @@ run:
   dir: outputs/${task}/${now:%Y-%m-%d_%H-%M-%S}
 sweep:
   dir: multirun/${task}/${now:%Y-%m-%d_%H-%M-%S.%f}
-  subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+  # <num>_<overrides>, cut and hashed where too long for a folder name (sldstar.pipelines.job_dirs)
+  subdir: ${job_dir_name:${hydra.job.num},${hydra.job.override_dirname}}
