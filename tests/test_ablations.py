@@ -130,7 +130,7 @@ def test_every_entry_point_has_the_shared_run_and_sweep_folders(entry, overrides
     assert raw["job"]["chdir"] is False
     assert raw["run"]["dir"] == "outputs/${task}/${now:%Y-%m-%d_%H-%M-%S}"
     assert raw["sweep"] == {"dir": "multirun/${task}/${now:%Y-%m-%d_%H-%M-%S.%f}",
-                            "subdir": "${hydra.job.num}_${hydra.job.override_dirname}"}
+                            "subdir": "${job_dir_name:${hydra.job.num},${hydra.job.override_dirname}}"}
     assert re.fullmatch(rf"outputs/{entry}/\d{{4}}-\d\d-\d\d_\d\d-\d\d-\d\d", hydra.run.dir)
     assert {"ensemble.member", "logger", "logger.save_dir", "logger.experiment", "logger.tracking_uri",
             "trainer.enable_progress_bar", "paths.data_dir", "paths.models_dir", "paths.cache_dir",
