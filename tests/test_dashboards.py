@@ -106,19 +106,37 @@ def _serving(cmd: list[str], url: str, log: Path, timeout: float = 180.0):
                 proc.wait(timeout=20)
 
 
-def _page_text(url: str, workdir: Path, screenshot: Path) -> str:
+def _wait_for_tags(url: str, tags: list[str], timeout: float = 120.0) -> None:
+    """Poll TensorBoard's scalar-tags endpoint until every tag appears in it."""
+    deadline = time.monotonic() + timeout
+    while True:
+        with urllib.request.urlopen(url, timeout=5) as r:
+            listed = r.read().decode()
+        if all(tag in listed for tag in tags):
+            return
+        if time.monotonic() > deadline:
+            raise AssertionError(f"TensorBoard lists {listed[:500]} after {timeout} s, not all of {tags}")
+        time.sleep(1.0)
+
+
+def _page_text(url: str, workdir: Path, screenshot: Path, expect: str | None = None) -> str:
     """The text a person sees at ``url`` once its scripts ran (Chromium's DOM after a virtual 20 s), and a
-    screenshot of it."""
+    screenshot of it. With ``expect``, the page is loaded again (up to three times, as a person reloads) until that
+    text is on it: a chart card can render after the DOM was taken on a loaded machine."""
     chromium = _chromium()
     common = [chromium, *CHROMIUM_FLAGS, "--virtual-time-budget=20000"]
-    dom = subprocess.run([*common, f"--user-data-dir={workdir / 'profile-dom'}", "--dump-dom", url],
-                         capture_output=True, text=True, timeout=180)
-    assert dom.returncode == 0, dom.stderr[-2000:]
+    for _ in range(3):
+        dom = subprocess.run([*common, f"--user-data-dir={workdir / 'profile-dom'}", "--dump-dom", url],
+                             capture_output=True, text=True, timeout=180)
+        assert dom.returncode == 0, dom.stderr[-2000:]
+        visible = re.sub(r"(?s)<(script|style)\b[^>]*>.*?</\1>", " ", dom.stdout)
+        text = " ".join(html.unescape(re.sub(r"<[^>]+>", " ", visible)).split())
+        if expect is None or expect in text.replace(" /", "/"):
+            break
     shot = subprocess.run([*common, f"--user-data-dir={workdir / 'profile-shot'}", f"--screenshot={screenshot}", url],
                           capture_output=True, text=True, timeout=180)
     assert shot.returncode == 0 and screenshot.stat().st_size > 10_000, shot.stderr[-2000:]
-    visible = re.sub(r"(?s)<(script|style)\b[^>]*>.*?</\1>", " ", dom.stdout)
-    return " ".join(html.unescape(re.sub(r"<[^>]+>", " ", visible)).split())
+    return text
 
 
 def _sweep(tmp_path: Path, data_dir: Path, logger: list[str]) -> Path:
@@ -160,10 +178,16 @@ def test_tensorboard_shows_every_run_of_a_sweep_with_its_metrics(tiny_prepared, 
     with _serving([sys.executable, "-m", "tensorboard.main", "--logdir", str(logdir), "--host", "127.0.0.1",
                    "--port", str(port), "--reload_interval", "1"], f"http://127.0.0.1:{port}/",
                   tmp_path / "tensorboard.log"):
+        # TensorBoard reads the event files in the background: wait until its own API lists both tags (a person
+        # would reload the page), else a loaded machine shows the run list before the charts
+        _wait_for_tags(f"http://127.0.0.1:{port}/data/plugin/scalars/tags",
+                       ["test/recall_5cm_5deg", "val/median_angular_error_deg"])
         # what a person sees after typing a metric into the "Filter tags" box (TensorBoard keeps it in the URL)
         url = f"http://127.0.0.1:{port}/?tagFilter="
-        recall = _page_text(url + "recall_5cm_5deg", tmp_path, tmp_path / "tensorboard_recall.png")
-        validation = _page_text(url + "median_angular_error_deg", tmp_path, tmp_path / "tensorboard_val.png")
+        recall = _page_text(url + "recall_5cm_5deg", tmp_path, tmp_path / "tensorboard_recall.png",
+                            expect="test/recall_5cm_5deg")
+        validation = _page_text(url + "median_angular_error_deg", tmp_path, tmp_path / "tensorboard_val.png",
+                                expect="val/median_angular_error_deg")
     for run in runs:  # the run list holds every run of the sweep, under the sweep's folder
         assert f"{experiment}/{run}" in recall, run
     # the evaluations' recall and the member's validation metric are charts of the page
