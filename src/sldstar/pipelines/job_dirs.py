@@ -7,9 +7,9 @@ bytes a file system allows per folder name, and the job dies in ``mkdir``. The e
 
 from __future__ import annotations
 
-import hashlib
-
 from omegaconf import OmegaConf
+
+from sldstar.io_utils import config_hash
 
 #: Longest job folder name in bytes (file systems allow 255; the rest is room for the tools that add suffixes).
 MAX_JOB_DIR_NAME = 200
@@ -17,12 +17,12 @@ MAX_JOB_DIR_NAME = 200
 
 def job_dir_name(num: int, override_dirname: str) -> str:
     """``<num>_<overrides>``; when longer than MAX_JOB_DIR_NAME bytes, the overrides are cut and end in the first 10
-    hex digits of their SHA-1, so that two jobs never share a folder (the full overrides are in the job's
+    hex digits of their hash (``config_hash``), so that two jobs never share a folder (the full overrides are in the job's
     ``.hydra/overrides.yaml``, which src/report.py reads)."""
     name = f"{num}_{override_dirname}"
     if len(name.encode()) <= MAX_JOB_DIR_NAME:
         return name
-    digest = hashlib.sha1(str(override_dirname).encode()).hexdigest()[:10]
+    digest = config_hash(override_dirname)[:10]
     head = name.encode()[: MAX_JOB_DIR_NAME - len(digest) - 1].decode(errors="ignore")
     return f"{head}-{digest}"
 
