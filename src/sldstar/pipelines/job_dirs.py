@@ -16,9 +16,9 @@ MAX_JOB_DIR_NAME = 200
 
 
 def job_dir_name(num: int, override_dirname: str) -> str:
-    """``<num>_<overrides>``; when longer than MAX_JOB_DIR_NAME bytes, the overrides are cut and end in the first 10
-    hex digits of their hash (``config_hash``), so that two jobs never share a folder (the full overrides are in the job's
-    ``.hydra/overrides.yaml``, which src/report.py reads)."""
+    """``<num>_<overrides>``; when longer than MAX_JOB_DIR_NAME bytes, the overrides are cut and end in the first
+    10 hex digits of their hash (``config_hash``), so that two jobs never share a folder (the full overrides are in
+    the job's ``.hydra/overrides.yaml``, which src/report.py reads)."""
     name = f"{num}_{override_dirname}"
     if len(name.encode()) <= MAX_JOB_DIR_NAME:
         return name
