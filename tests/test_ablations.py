@@ -149,3 +149,17 @@ def test_a_sweep_job_folder_name_fits_a_file_system_and_stays_unique():
     subdir = OmegaConf.to_container(OmegaConf.load(CONF / "hydra" / "default.yaml"))["sweep"]["subdir"]
     job = OmegaConf.create({"hydra": {"job": {"num": 7, "override_dirname": long}, "sweep": {"subdir": subdir}}})
     assert job.hydra.sweep.subdir == job_dir_name(7, long) != f"7_{long}"
+
+
+def test_sensor_augmentation_group_sets_the_jitter_and_keys_only_what_it_changes():
+    from sldstar.pipelines.members import data_key
+
+    official = _compose(["experiment=cpu_reference"])
+    sensor = _compose(["experiment=cpu_reference", "augmentation=sensor"])
+    assert official.data.exposure_stops == 0 and official.data.noise_std == 0
+    assert sensor.data.exposure_stops > 0 and sensor.data.noise_std > 0 and sensor.data.photometric
+    # off, the new keys stay out of the member key (maps trained before them keep their folders); on, they count
+    assert "exposure_stops" not in data_key(official.data) and "noise_std" not in data_key(official.data)
+    assert data_key(sensor.data)["noise_std"] == sensor.data.noise_std
+    assert {k: v for k, v in data_key(sensor.data).items() if k not in ("exposure_stops", "noise_std")} == \
+        data_key(official.data)

@@ -303,6 +303,54 @@ def test_photometric_jitter_range(scene_data):
     assert np.abs(offsets[~per_channel]).max() > 0.02
 
 
+def test_sensor_jitter_keeps_the_official_draws_and_batches_when_off(scene_data):
+    scene, xyz, vis, cache = scene_data
+    off, on = _sampler(scene, xyz, vis, cache), _sampler(scene, xyz, vis, cache, exposure_stops=1.0, noise_std=0.1)
+    assert not off.sensor_jitter and on.sensor_jitter
+    for key in [(0, 0), (1, 3), (2, 4)]:
+        a, b = item_parameters(off, 3, key), item_parameters(on, 3, key)
+        for field in ("landmarks", "frames", "quaternions", "focal_scales", "shift", "fallback_shift",
+                      "random_corner", "photometric_offset"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
+        assert np.all(a.gain == 1.0) and np.all(a.noise_std == 0.0)
+        assert np.all((b.gain >= 0.5) & (b.gain <= 2.0)) and np.ptp(b.gain) > 0
+        assert np.all((b.noise_std >= 0) & (b.noise_std <= 0.1)) and np.ptp(b.noise_std) > 0
+    keys = [(0, 1), (0, 2)]
+    plain, jittered = _fast(off, off.dataset(cache, seed=3), keys), _fast(on, on.dataset(cache, seed=3), keys)
+    again = _fast(on, on.dataset(cache, seed=3), keys)
+    for key in plain:  # only the pixels change, the same way for the same batch
+        assert torch.equal(jittered[key], again[key]), key
+        if key != "image":
+            assert torch.equal(plain[key], jittered[key]), key
+    assert not torch.equal(plain["image"], jittered["image"])
+    assert jittered["image"].min() >= 0 and jittered["image"].max() <= 1
+
+
+def test_sensor_jitter_gain_and_noise_act_as_documented(scene_data):
+    scene, xyz, vis, cache = scene_data
+    keys = [(0, 1), (0, 2), (0, 3)]
+    plain_sampler = _sampler(scene, xyz, vis, cache, photometric=False)
+    plain = _fast(plain_sampler, plain_sampler.dataset(cache, seed=4), keys)["image"]
+    # exposure only: each patch's linear light scaled by its gain (away from the clipping at 1)
+    exposed_sampler = _sampler(scene, xyz, vis, cache, photometric=False, exposure_stops=1.0)
+    dataset = exposed_sampler.dataset(cache, seed=4)
+    gain = torch.from_numpy(np.concatenate([dataset[k]["gain"] for k in keys]))
+    exposed = _fast(exposed_sampler, dataset, keys)["image"]
+    unclipped = plain.pow(2.2) * gain[:, None, None, None] < 0.99
+    ratio = exposed.pow(2.2)[unclipped] / plain.pow(2.2).clamp_min(1e-6)[unclipped]
+    expected = gain[:, None, None, None].expand_as(plain)[unclipped]
+    torch.testing.assert_close(ratio[plain[unclipped] > 0.1], expected[plain[unclipped] > 0.1], atol=1e-3, rtol=1e-3)
+    # noise only: per patch, the pixel differences have the patch's standard deviation (before the clamp)
+    noisy_sampler = _sampler(scene, xyz, vis, cache, photometric=False, noise_std=0.2)
+    dataset = noisy_sampler.dataset(cache, seed=4)
+    std = np.concatenate([dataset[k]["noise_std"] for k in keys])
+    noisy = _fast(noisy_sampler, dataset, keys)["image"]
+    inside = (plain > 0.25) & (plain < 0.75)
+    for k in np.flatnonzero(std > 0.02):
+        diff = (noisy[k] - plain[k])[inside[k]]
+        assert abs(float(diff.std()) / std[k] - 1) < 0.15, (k, float(diff.std()), std[k])
+
+
 def test_patch_sampler_validates_inputs(scene_data):
     scene, xyz, vis, cache = scene_data
     with pytest.raises(ValueError, match="multiple of the output stride"):

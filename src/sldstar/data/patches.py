@@ -67,7 +67,10 @@ class PatchParameters:
     ``frames`` (P,) global image index of each patch, ``quaternions`` (Q, 4) unit (w, x, y, z) virtual
     rotations, ``focal_scales`` (Q,), ``shift`` (Q, 2) and ``fallback_shift`` (Q, 2) uniforms u in [0, 1)
     (the landmark lands u * patch_size from the patch's left/top edge, x then y), ``random_corner`` (R, 2)
-    uniforms of the random crops' left/top, ``photometric_offset`` (P, 3) colour offsets in [0, 1] units.
+    uniforms of the random crops' left/top, ``photometric_offset`` (P, 3) colour offsets in [0, 1] units,
+    ``gain`` (P,) exposure factors on linear light, ``noise_std`` (P,) sensor-noise standard deviations in [0, 1]
+    units (1 and 0 unless ``exposure_stops`` / ``noise_std`` are set) and ``noise_seed`` the item's seed of the
+    per-pixel noise.
     """
 
     item: int
@@ -79,6 +82,9 @@ class PatchParameters:
     fallback_shift: np.ndarray
     random_corner: np.ndarray
     photometric_offset: np.ndarray
+    gain: np.ndarray
+    noise_std: np.ndarray
+    noise_seed: int
 
 
 @dataclass(frozen=True)
@@ -141,12 +147,17 @@ class PatchSampler:
         focal_range: fx, fy of the virtual camera are multiplied by U[lo, hi].
         max_outside: fraction of sampling points outside the image above which a warp is discarded.
         photometric: add the official colour jitter.
+        exposure_stops: s > 0 multiplies each patch's linear light (sRGB taken as gamma 2.2) by 2^(s (2U - 1)),
+            a camera's exposure error of up to s stops either way (not official; 0: off).
+        noise_std: n > 0 adds per-pixel, per-channel Gaussian noise of standard deviation n U (in [0, 1] image
+            units) to each patch, the sensor noise of dim, auto-exposed sessions (not official; 0: off).
     """
 
     def __init__(self, landmarks_xyz, visibility, train_frames, K, R, t, image_size, patch_size: int = 96,
                  positives: int = 4, randoms: int = 4, output_stride: int = 8, sigma: float | None = None,
                  augment: bool = True, rotation_range: float = 0.1, focal_range=(0.9, 1.1),
-                 max_outside: float = 0.25, photometric: bool = True):
+                 max_outside: float = 0.25, photometric: bool = True, exposure_stops: float = 0.0,
+                 noise_std: float = 0.0):
         self.landmarks_xyz = np.asarray(landmarks_xyz, dtype=np.float64)
         self.visibility = np.asarray(visibility).astype(bool)
         self.train_frames = np.asarray(train_frames, dtype=np.int64).reshape(-1)
@@ -161,6 +172,7 @@ class PatchSampler:
         self.rotation_range = float(rotation_range)
         self.focal_range = (float(focal_range[0]), float(focal_range[1]))
         self.max_outside = float(max_outside)
+        self.exposure_stops, self.noise_std = float(exposure_stops), float(noise_std)
         self._validate()
         # Visible train images of each landmark as CSR lists, for O(1) positive-image draws.
         rows, cols = np.nonzero(self.visibility[:, self.train_frames])
@@ -195,6 +207,8 @@ class PatchSampler:
             raise ValueError(f"focal_range must satisfy 0 < lo <= hi, got {self.focal_range}")
         if not 0 <= self.max_outside <= 1:
             raise ValueError(f"max_outside must be a fraction in [0, 1], got {self.max_outside}")
+        if not (self.exposure_stops >= 0 and self.noise_std >= 0):
+            raise ValueError(f"exposure_stops and noise_std must be >= 0, got {self.exposure_stops}, {self.noise_std}")
 
     # -- sizes ------------------------------------------------------------------------------------
     @property
@@ -247,6 +261,10 @@ class PatchSampler:
         channel_offset = 0.02 * (rng.random((P, 3)) - 0.5)  # +-0.01 per channel (p = 1/2)
         common_offset = 0.2 * (rng.random((P, 1)) - 0.5)  # else +-0.1 shared by the three channels
         offset = channel_offset if per_channel else np.repeat(common_offset, 3, axis=1)
+        # Drawn after every official draw, so that those stay the same whether the sensor jitter is on or off.
+        gain = 2.0 ** (self.exposure_stops * (2.0 * rng.random(P) - 1.0))
+        noise_std = self.noise_std * rng.random(P)
+        noise_seed = int(rng.integers(0, 2**40))
         if not self.augment:
             quaternions = np.tile([1.0, 0.0, 0.0, 0.0], (Q, 1))
             focal_scales = np.ones(Q)
@@ -254,7 +272,7 @@ class PatchSampler:
             offset = np.zeros((P, 3))
         frames = np.concatenate([positive_frames, np.full(Rn, self.train_frames[item])]).astype(np.int64)
         return PatchParameters(int(item), landmarks.astype(np.int64), frames, quaternions, focal_scales, shift,
-                               fallback_shift, random_corner, offset)
+                               fallback_shift, random_corner, offset, gain, noise_std, noise_seed)
 
     def patch_geometry(self, params: PatchParameters) -> PatchGeometry:
         """Cameras, placement, fallback and source windows of the item's patches (numpy, float64)."""
@@ -311,6 +329,22 @@ class PatchSampler:
             self._device_landmarks[key] = torch.as_tensor(self.landmarks_xyz, dtype=dtype, device=device)
         return self._device_landmarks[key]
 
+    @property
+    def sensor_jitter(self) -> bool:
+        """Whether exposure or noise jitter is on (off: the batches are the official ones bit for bit)."""
+        return self.exposure_stops > 0 or self.noise_std > 0
+
+    @staticmethod
+    def _sensor_jitter(image: torch.Tensor, b: dict) -> torch.Tensor:
+        """Exposure gain on linear light, then Gaussian sensor noise; ``image`` (P, 3, h, w) in [0, 1]."""
+        gain = b["gain"].float()[:, None, None, None]
+        image = (image.clamp(0.0, 1.0).pow(2.2) * gain).clamp_(0.0, 1.0).pow_(1.0 / 2.2)
+        # One generator per batch, seeded by its items' seeds: the same batch gets the same noise.
+        seed = int(b["noise_seed"].sum()) % 2**62
+        generator = torch.Generator(device=image.device).manual_seed(seed)
+        noise = torch.randn(image.shape, generator=generator, device=image.device, dtype=image.dtype)
+        return image + noise * b["noise_std"].float()[:, None, None, None]
+
     def build_batch(self, batch: dict, device: torch.device | str | None = None,
                     channels_last: bool = False) -> dict:
         """Warp, label and jitter a collated batch of items (:func:`collate_patch_items`) on ``device``.
@@ -349,6 +383,8 @@ class PatchSampler:
         grid = torch.stack([x_h / w_h, y_h / w_h], dim=-1)
         sampled = F.grid_sample(window, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         image = torch.where(b["warped"][:, None, None, None], sampled, window[:, :, :ps, :ps])
+        if self.sensor_jitter:
+            image = self._sensor_jitter(image, b)
         image = (image + b["photometric_offset"].float()[:, :, None, None]).clamp_(0.0, 1.0)
         if channels_last:
             image = image.contiguous(memory_format=torch.channels_last)
@@ -394,7 +430,8 @@ class PatchDataset(Dataset):
     Returns a dict of numpy arrays, all with the item's P patches first: ``window`` (P, h, w, 3) uint8
     (zero padded to the largest window), ``window_origin``, ``origin`` (P, 2) int64, ``K_source``, ``K_patch``,
     ``R_aug``, ``R_patch`` (P, 3, 3), ``t_patch`` (P, 3) float64, ``warped`` (P,) bool, ``visible`` (P, L) bool,
-    ``photometric_offset`` (P, 3) float32, ``frame`` (P,) and ``patch_landmark`` (P,) int64.
+    ``photometric_offset`` (P, 3), ``gain`` (P,), ``noise_std`` (P,) float32, ``noise_seed`` (P,) (the item's seed,
+    once per patch), ``frame`` (P,) and ``patch_landmark`` (P,) int64.
     """
 
     def __init__(self, sampler: PatchSampler, images: ImageCache | np.ndarray, seed: int = 0):
@@ -430,6 +467,8 @@ class PatchDataset(Dataset):
                 "R_patch": geom.R_patch, "t_patch": geom.t_patch, "warped": geom.warped,
                 "visible": self.sampler.visibility[:, params.frames].T.copy(),
                 "photometric_offset": params.photometric_offset.astype(np.float32),
+                "gain": params.gain.astype(np.float32), "noise_std": params.noise_std.astype(np.float32),
+                "noise_seed": np.full(P, params.noise_seed, np.int64),
                 "frame": params.frames, "patch_landmark": patch_landmark}
 
 

@@ -75,6 +75,18 @@ VALIDATION_DETECTION_KEYS = ("detection_threshold", "window", "detection_method"
 FitMember = Callable[[Path, str], Path]
 
 
+# data keys added after maps were trained, with the value that leaves the training as it was: left out of the key
+# at that value, so that the maps trained before they existed stay valid
+DATA_KEYS_OFF = {"exposure_stops": 0.0, "noise_std": 0.0}
+
+
+def data_key(data: DictConfig) -> dict:
+    """The data settings that change the trained weights."""
+    # neither the number of workers nor the memory layout changes the weights
+    return {k: v for k, v in _plain(data).items()
+            if k not in ("num_workers", "channels_last") and not (k in DATA_KEYS_OFF and v == DATA_KEYS_OFF[k])}
+
+
 def ensemble_key(cfg: DictConfig, prepared: PreparedScene) -> dict:
     """Everything that changes the trained networks (see the module docstring)."""
     # not max_time: a guard that stopped a member is recorded in its done.json (see the module docstring)
@@ -93,8 +105,7 @@ def ensemble_key(cfg: DictConfig, prepared: PreparedScene) -> dict:
             "inputs": read,
             "backbone": _plain(cfg.backbone), "model": _plain(cfg.model), "partition": _plain(cfg.partition),
             "ensemble": [cfg.ensemble.landmarks_per_member, cfg.ensemble.num_members],
-            # neither the number of workers nor the memory layout changes the weights
-            "data": {k: v for k, v in _plain(cfg.data).items() if k not in ("num_workers", "channels_last")},
+            "data": data_key(cfg.data),
             "optim": _plain(cfg.optim), "trainer": trainer, "seed": cfg.seed,
             # validation picks best.ckpt with these detection settings, so they change the kept network
             "validation_detection": {k: cfg.solver[k] for k in VALIDATION_DETECTION_KEYS}}
