@@ -1,0 +1,126 @@
+"""What limits the poses of a trained ensemble: the solver, or the detections' pixel noise?
+
+    python benchmarks/bench_pose_limit.py --ensemble data/models/synthetic/<ensemble>            # val split
+    python benchmarks/bench_pose_limit.py --ensemble <ensemble or run> --split test --override solver.ransac_threshold_px=8
+
+On one split, with the settings the ensemble records (sldstar.localization.settings; --override changes one), the
+detections (cached by sldstar.pipelines.localize.predict) are solved four ways with the same solver:
+
+- ``solver``: every detection, as the evaluation does;
+- ``oracle inliers``: only the detections within the RANSAC threshold of their landmark's true projection (no
+  outlier left: what a perfect outlier rejection would give);
+- ``iid noise``: the true projections of those same landmarks, plus independent Gaussian noise with the
+  per-axis standard deviation the inliers have on this split (what detections that are unbiased and independent
+  would give);
+- ``exact``: the true projections of those landmarks without noise (the solver's own floor).
+
+If ``solver`` is close to ``oracle inliers``, false detections do not cost poses; if ``oracle inliers`` is close
+to ``iid noise``, the pixel error of the detections sets the pose error and only better detections (or more of
+them) help. Prints a markdown table with the command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from sldstar.geometry import pose_error, project
+from sldstar.localization.detections import detection_weights
+from sldstar.localization.ensemble import Ensemble
+from sldstar.localization.settings import DETECTION_KEYS, resolve_settings
+from sldstar.localization.solver import solve_pose
+from sldstar.pipelines.localize import predict
+from sldstar.scene.indoor6 import Indoor6Scene
+
+
+def parse_overrides(overrides: list[str]) -> dict:
+    """``solver.window=5`` -> ``{"solver": {"window": 5}}`` (the layout of evaluation.json)."""
+    changes: dict = {}
+    for override in overrides:
+        key, _, value = override.partition("=")
+        *parents, leaf = key.split(".")
+        target = changes
+        for parent in parents:
+            target = target.setdefault(parent, {})
+        target[leaf] = yaml.safe_load(value)
+    return changes
+
+
+def recalls(errors: list[tuple[float, float]]) -> dict:
+    """Recall at 2 cm / 2 deg and 5 cm / 5 deg and the median errors of (rotation deg, translation m) pairs."""
+    rot, trans = np.array(errors, float).T
+    trans_cm = trans * 100
+    return {"2cm": np.mean((rot < 2) & (trans_cm < 2)), "5cm": np.mean((rot < 5) & (trans_cm < 5)),
+            "trans": np.median(trans_cm), "rot": np.median(rot)}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--ensemble", required=True, type=Path, help="ensemble folder, or a training run that has one")
+    p.add_argument("--split", default="val", help="scene split (default val: choose settings there)")
+    p.add_argument("--override", action="append", default=[], help="evaluation setting, e.g. solver.window=5")
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulated noise")
+    a = p.parse_args(argv)
+    ensemble_dir = a.ensemble
+    if not (ensemble_dir / "ensemble.json").is_file():
+        ensemble_dir = Path((ensemble_dir / "ensemble_dir.txt").read_text().strip())
+    settings = resolve_settings(ensemble_dir, parse_overrides(a.override))
+    cfg = settings.solver
+    detection = {k: settings.solver_group()[k] for k in DETECTION_KEYS}
+    manifest = json.loads((ensemble_dir / "ensemble.json").read_text())
+    scene = Indoor6Scene(manifest["scene"]["root"], manifest["scene"]["name"])
+    frames = scene.split_indices(a.split)
+    ensemble = Ensemble.from_dir(ensemble_dir, "cpu")
+    pred = predict(ensemble, ensemble_dir, scene, frames, detection, "sequential",
+                   int(manifest["scene"]["image_downsample"]), progress=False)
+    xyz = ensemble.landmarks_xyz
+    R_true, t_true = scene.poses()
+    threshold = cfg.ransac_threshold_px  # pixels of the network input, as the detections
+
+    per_image, residuals = [], []
+    for i, frame in enumerate(frames):
+        found = np.flatnonzero(pred["detected"][i])
+        K = pred["K"][i]
+        true_uv = project(xyz[found], R_true[frame], t_true[frame], K)[0]
+        offset = pred["uv"][i][found] - true_uv
+        inlier = np.linalg.norm(offset, axis=1) < threshold
+        residuals.append(offset[inlier])
+        per_image.append((found, true_uv, inlier, K))
+    noise_std = np.concatenate(residuals).std(axis=0)  # (2,) px per axis over the split's inliers
+
+    rng = np.random.default_rng(a.seed)
+    errors: dict[str, list] = {"solver": [], "oracle inliers": [], "iid noise": [], "exact": []}
+    failed = (180.0, float("inf"))
+    for i, (found, true_uv, inlier, K) in enumerate(per_image):
+        frame = frames[i]
+        weights = detection_weights(pred["peak"][i][found], cfg.weight_exponent)
+        keep = found[inlier]
+        cases = {"solver": (pred["uv"][i][found], found, weights),
+                 "oracle inliers": (pred["uv"][i][keep], keep, weights[inlier]),
+                 "iid noise": (true_uv[inlier] + rng.normal(0.0, noise_std, (len(keep), 2)), keep, weights[inlier]),
+                 "exact": (true_uv[inlier], keep, weights[inlier])}
+        for name, (uv, ids, w) in cases.items():
+            result = solve_pose(uv, xyz[ids], K, w, cfg)
+            errors[name].append(pose_error(result.R, result.t, R_true[frame], t_true[frame])
+                                if result.success else failed)
+
+    cmd = "python benchmarks/bench_pose_limit.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    inliers = np.mean([inl.sum() for _, _, inl, _ in per_image])
+    print(f"# What limits the poses: {ensemble_dir.name}, {scene.name} {a.split} ({len(frames)} images)")
+    print(f"command: `{cmd.strip()}`; solver {cfg.method}, RANSAC {threshold} px, v^{cfg.weight_exponent}; "
+          f"{np.mean([len(f) for f, _, _, _ in per_image]):.1f} detections and {inliers:.1f} oracle inliers per "
+          f"image, inlier noise std {noise_std[0]:.2f} / {noise_std[1]:.2f} px (x / y)\n")
+    print("| detections solved | 2 cm / 2 deg | 5 cm / 5 deg | median trans (cm) | median rot (deg) |")
+    print("|---|---|---|---|---|")
+    for name, errs in errors.items():
+        r = recalls(errs)
+        print(f"| {name} | {r['2cm']:.1%} | {r['5cm']:.1%} | {r['trans']:.2f} | {r['rot']:.3f} |")
+
+
+if __name__ == "__main__":
+    main()
