@@ -33,14 +33,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 
 from sldstar.data.image_cache import load_resized_image, training_intrinsics
 from sldstar.geometry import intrinsics_matrix, look_at, pose_error, project, quat_wxyz_to_matrix
 from sldstar.localization.detections import detection_weights, extract_detections
 from sldstar.localization.ensemble import Ensemble
 from sldstar.localization.runtime import check_runtime
-from sldstar.localization.settings import resolve_settings
+from sldstar.localization.settings import overrides_from_dotlist, resolve_settings
 from sldstar.localization.solver import SolverConfig, solve_pose
 from sldstar.models.lightning_module import LandmarkDetectorModule
 from sldstar.pipelines.localize import DETECTION_KEYS, evaluate_ensemble, predict
@@ -90,15 +89,7 @@ def trained_ensemble_table(a, argv) -> None:
         check_runtime(runtime, precision)
     if runtimes[0] != ("torch", "float32"):
         runtimes.insert(0, ("torch", "float32"))  # the baseline of every ratio
-    changes: dict = {}
-    for override in a.override:  # solver.window=5 -> {"solver": {"window": 5}} (the layout of evaluation.json)
-        key, _, value = override.partition("=")
-        *parents, leaf = key.split(".")
-        target = changes
-        for parent in parents:
-            target = target.setdefault(parent, {})
-        target[leaf] = yaml.safe_load(value)
-    settings = resolve_settings(ensemble_dir, changes)
+    settings = resolve_settings(ensemble_dir, overrides_from_dotlist(a.override))
     detection = {k: settings.solver_group()[k] for k in DETECTION_KEYS}
     manifest = json.loads((ensemble_dir / "ensemble.json").read_text())
     scene = Indoor6Scene(manifest["scene"]["root"], manifest["scene"]["name"])

@@ -1,7 +1,7 @@
 """What limits the poses of a trained ensemble: the solver, or the detections' pixel noise?
 
     python benchmarks/bench_pose_limit.py --ensemble data/models/synthetic/<ensemble>            # val split
-    python benchmarks/bench_pose_limit.py --ensemble <ensemble or run> --split test --override solver.ransac_threshold_px=8
+    python benchmarks/bench_pose_limit.py --ensemble <ensemble or run> --override solver.ransac_threshold_px=8
 
 On one split, with the settings the ensemble records (sldstar.localization.settings; --override changes one), the
 detections (cached by sldstar.pipelines.localize.predict) are solved four ways with the same solver:
@@ -27,28 +27,14 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from sldstar.geometry import pose_error, project
 from sldstar.localization.detections import detection_weights
 from sldstar.localization.ensemble import Ensemble
-from sldstar.localization.settings import DETECTION_KEYS, resolve_settings
+from sldstar.localization.settings import DETECTION_KEYS, overrides_from_dotlist, resolve_settings
 from sldstar.localization.solver import solve_pose
 from sldstar.pipelines.localize import predict
 from sldstar.scene.indoor6 import Indoor6Scene
-
-
-def parse_overrides(overrides: list[str]) -> dict:
-    """``solver.window=5`` -> ``{"solver": {"window": 5}}`` (the layout of evaluation.json)."""
-    changes: dict = {}
-    for override in overrides:
-        key, _, value = override.partition("=")
-        *parents, leaf = key.split(".")
-        target = changes
-        for parent in parents:
-            target = target.setdefault(parent, {})
-        target[leaf] = yaml.safe_load(value)
-    return changes
 
 
 def recalls(errors: list[tuple[float, float]]) -> dict:
@@ -69,7 +55,7 @@ def main(argv=None):
     ensemble_dir = a.ensemble
     if not (ensemble_dir / "ensemble.json").is_file():
         ensemble_dir = Path((ensemble_dir / "ensemble_dir.txt").read_text().strip())
-    settings = resolve_settings(ensemble_dir, parse_overrides(a.override))
+    settings = resolve_settings(ensemble_dir, overrides_from_dotlist(a.override))
     cfg = settings.solver
     detection = {k: settings.solver_group()[k] for k in DETECTION_KEYS}
     manifest = json.loads((ensemble_dir / "ensemble.json").read_text())

@@ -181,3 +181,11 @@ def test_estimated_poses_open_as_a_colmap_model(trained):
         frame = scene.frames[scene.image_names.index(image.name)]
         np.testing.assert_allclose(image.camera.calibration_matrix(), frame.K)
         assert (image.camera.width, image.camera.height) == (frame.width, frame.height)
+
+
+def test_overrides_from_dotlist_nests_keys_and_parses_values():
+    from sldstar.localization.settings import overrides_from_dotlist
+
+    assert overrides_from_dotlist(["solver.window=5", "solver.detection_method=quadratic", "split=val",
+                                   "max_images=null"]) == \
+        {"solver": {"window": 5, "detection_method": "quadratic"}, "split": "val", "max_images": None}

@@ -30,6 +30,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import yaml
 from omegaconf import OmegaConf
 
 from sldstar.io_utils import atomic_write_text
@@ -143,6 +144,20 @@ def recorded_settings(folder: str | Path) -> tuple[dict, Path] | None:
             if "eval_split" in cfg and "solver" in cfg:  # a training config (not, e.g., a localize job's)
                 return _train_config_settings(cfg), path
     return None
+
+
+def overrides_from_dotlist(dotlist: list[str]) -> dict:
+    """``["solver.window=5"]`` -> ``{"solver": {"window": 5}}``: command-line settings in the layout of
+    evaluation.json, for :func:`resolve_settings` (values parsed as YAML)."""
+    changes: dict = {}
+    for override in dotlist:
+        key, _, value = override.partition("=")
+        *parents, leaf = key.split(".")
+        target = changes
+        for parent in parents:
+            target = target.setdefault(parent, {})
+        target[leaf] = yaml.safe_load(value)
+    return changes
 
 
 def resolve_settings(folder: str | Path, overrides: Mapping | None = None) -> EvaluationSettings:
