@@ -148,9 +148,10 @@ def trained_ensemble_table(a, argv) -> None:
               f"{(det0 == det).mean():.2%} | {np.median(offset) if len(offset) else 0:.2f} / "
               f"{offset.max() if len(offset) else 0:.1f} | {int((ok == ok0).sum())}/{n} | "
               f"{d_rot:.2g} deg, {100 * d_trans:.2g} cm | {m['export_size_mb']:.1f} |")
-    print(f"\nsettings of the ensemble (with --override): window {detection['window']}, detection threshold "
-          f"{detection['detection_threshold']}, RANSAC threshold {settings.solver.ransac_threshold_px} px; 'same "
-          "poses': images localized by both or by neither; the pose difference is over the images both localized")
+    print(f"\nsettings of the ensemble (with --override): detection {detection['detection_method']}, window "
+          f"{detection['window']}, detection threshold {detection['detection_threshold']}, RANSAC threshold "
+          f"{settings.solver.ransac_threshold_px} px, weights v^{settings.solver.weight_exponent}; 'same poses': "
+          "images localized by both or by neither; the pose difference is over the images both localized")
 
 
 def main(argv=None):
