@@ -37,7 +37,7 @@ import torch
 from sldstar.data.image_cache import load_resized_image, training_intrinsics
 from sldstar.geometry import intrinsics_matrix, look_at, pose_error, project, quat_wxyz_to_matrix
 from sldstar.localization.detections import detection_weights, extract_detections
-from sldstar.localization.ensemble import Ensemble
+from sldstar.localization.ensemble import Ensemble, find_ensemble_dir
 from sldstar.localization.runtime import check_runtime
 from sldstar.localization.settings import overrides_from_dotlist, resolve_settings
 from sldstar.localization.solver import SolverConfig, solve_pose
@@ -81,9 +81,7 @@ def test_images(ensemble_dir: Path, count: int) -> list[torch.Tensor]:
 
 
 def trained_ensemble_table(a, argv) -> None:
-    ensemble_dir = Path(a.ensemble) if a.ensemble else newest_ensemble(REPO / "data" / "models")
-    if not (ensemble_dir / "ensemble.json").is_file():
-        ensemble_dir = Path((ensemble_dir / "ensemble_dir.txt").read_text().strip())
+    ensemble_dir = find_ensemble_dir(a.ensemble) if a.ensemble else newest_ensemble(REPO / "data" / "models")
     runtimes = [tuple(r.split(":")) for r in a.runtimes.split(",")]
     for runtime, precision in runtimes:
         check_runtime(runtime, precision)

@@ -28,21 +28,14 @@ from pathlib import Path
 
 import numpy as np
 
+from sldstar.evaluation.metrics import FAILURE_ROT_ERR_DEG, FAILURE_TRANS_ERR_M, localization_metrics
 from sldstar.geometry import pose_error, project
 from sldstar.localization.detections import detection_weights
-from sldstar.localization.ensemble import Ensemble
+from sldstar.localization.ensemble import Ensemble, find_ensemble_dir
 from sldstar.localization.settings import DETECTION_KEYS, overrides_from_dotlist, resolve_settings
 from sldstar.localization.solver import solve_pose
 from sldstar.pipelines.localize import predict
 from sldstar.scene.indoor6 import Indoor6Scene
-
-
-def recalls(errors: list[tuple[float, float]]) -> dict:
-    """Recall at 2 cm / 2 deg and 5 cm / 5 deg and the median errors of (rotation deg, translation m) pairs."""
-    rot, trans = np.array(errors, float).T
-    trans_cm = trans * 100
-    return {"2cm": np.mean((rot < 2) & (trans_cm < 2)), "5cm": np.mean((rot < 5) & (trans_cm < 5)),
-            "trans": np.median(trans_cm), "rot": np.median(rot)}
 
 
 def main(argv=None):
@@ -52,9 +45,7 @@ def main(argv=None):
     p.add_argument("--override", action="append", default=[], help="evaluation setting, e.g. solver.window=5")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated noise")
     a = p.parse_args(argv)
-    ensemble_dir = a.ensemble
-    if not (ensemble_dir / "ensemble.json").is_file():
-        ensemble_dir = Path((ensemble_dir / "ensemble_dir.txt").read_text().strip())
+    ensemble_dir = find_ensemble_dir(a.ensemble)
     settings = resolve_settings(ensemble_dir, overrides_from_dotlist(a.override))
     cfg = settings.solver
     detection = {k: settings.solver_group()[k] for k in DETECTION_KEYS}
@@ -81,7 +72,7 @@ def main(argv=None):
 
     rng = np.random.default_rng(a.seed)
     errors: dict[str, list] = {"solver": [], "oracle inliers": [], "iid noise": [], "exact": []}
-    failed = (180.0, float("inf"))
+    failed = (FAILURE_ROT_ERR_DEG, FAILURE_TRANS_ERR_M)
     for i, (found, true_uv, inlier, K) in enumerate(per_image):
         frame = frames[i]
         weights = detection_weights(pred["peak"][i][found], cfg.weight_exponent)
@@ -104,8 +95,9 @@ def main(argv=None):
     print("| detections solved | 2 cm / 2 deg | 5 cm / 5 deg | median trans (cm) | median rot (deg) |")
     print("|---|---|---|---|---|")
     for name, errs in errors.items():
-        r = recalls(errs)
-        print(f"| {name} | {r['2cm']:.1%} | {r['5cm']:.1%} | {r['trans']:.2f} | {r['rot']:.3f} |")
+        m = localization_metrics(*np.array(errs, float).T)
+        print(f"| {name} | {m['recall_2cm_2deg']:.1%} | {m['recall_5cm_5deg']:.1%} | {m['median_trans_err_cm']:.2f} | "
+              f"{m['median_rot_err_deg']:.3f} |")
 
 
 if __name__ == "__main__":
