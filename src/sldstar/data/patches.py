@@ -334,16 +334,19 @@ class PatchSampler:
         """Whether exposure or noise jitter is on (off: the batches are the official ones bit for bit)."""
         return self.exposure_stops > 0 or self.noise_std > 0
 
-    @staticmethod
-    def _sensor_jitter(image: torch.Tensor, b: dict) -> torch.Tensor:
-        """Exposure gain on linear light, then Gaussian sensor noise; ``image`` (P, 3, h, w) in [0, 1]."""
-        gain = b["gain"].float()[:, None, None, None]
-        image = (image.clamp(0.0, 1.0).pow(2.2) * gain).clamp_(0.0, 1.0).pow_(1.0 / 2.2)
-        # One generator per batch, seeded by its items' seeds: the same batch gets the same noise.
-        seed = int(b["noise_seed"].sum()) % 2**62
-        generator = torch.Generator(device=image.device).manual_seed(seed)
-        noise = torch.randn(image.shape, generator=generator, device=image.device, dtype=image.dtype)
-        return image + noise * b["noise_std"].float()[:, None, None, None]
+    def _sensor_jitter(self, image: torch.Tensor, b: dict) -> torch.Tensor:
+        """Exposure gain on linear light, then Gaussian sensor noise (each only if on); ``image`` (P, 3, h, w) in
+        [0, 1]."""
+        if self.exposure_stops > 0:
+            gain = b["gain"].float()[:, None, None, None]
+            image = (image.clamp(0.0, 1.0).pow(2.2) * gain).clamp_(0.0, 1.0).pow_(1.0 / 2.2)
+        if self.noise_std > 0:
+            # One generator per batch, seeded by its items' seeds: the same batch gets the same noise.
+            seed = int(b["noise_seed"].sum()) % 2**62
+            generator = torch.Generator(device=image.device).manual_seed(seed)
+            noise = torch.randn(image.shape, generator=generator, device=image.device, dtype=image.dtype)
+            image = image + noise * b["noise_std"].float()[:, None, None, None]
+        return image
 
     def build_batch(self, batch: dict, device: torch.device | str | None = None,
                     channels_last: bool = False) -> dict:
