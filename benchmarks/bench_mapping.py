@@ -73,7 +73,8 @@ def main(argv=None):
     py = sys.executable
     common = [f"ensemble={a.ensemble}", "logger=csv", *a.override]
     # the scene is prepared before the clock starts (a no-op when it is prepared already)
-    prepare_overrides = [o for o in a.override if o.split("=")[0].split(".")[0] in PREPARE_GROUPS]
+    # the group of an override, with Hydra's + / ++ / ~ prefixes taken off (`+scene.generator.seed=1` is scene's)
+    prepare_overrides = [o for o in a.override if o.split("=")[0].lstrip("+~").split(".")[0] in PREPARE_GROUPS]
     run_timed([py, "src/prepare.py", *prepare_overrides, f"hydra.run.dir={work / 'runs' / 'prepare'}"], env,
               work / "logs" / "prepare.log")
 
