@@ -1,4 +1,4 @@
-"""Time to map: a whole map (every member trained from scratch, then exported) from a prepared scene, per recipe.
+"""Time to map: a whole map (every member trained anew, then exported) from a prepared scene, per recipe.
 
     python benchmarks/bench_mapping.py                                   # 20 x 3 on the synthetic scene, 4 rows
     python benchmarks/bench_mapping.py --ensemble 150x2 --threads 2
