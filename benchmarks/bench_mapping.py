@@ -31,6 +31,8 @@ import time
 from datetime import datetime
 from pathlib import Path
 
+from hydra.core.override_parser.overrides_parser import OverridesParser
+
 REPO = Path(__file__).resolve().parents[1]
 RECIPES = {"independent": [], "shared": ["model=sldstar_shared"]}
 PREPARE_GROUPS = ("scene", "visibility", "paths", "prepare")  # the overrides src/prepare.py takes too
@@ -73,8 +75,9 @@ def main(argv=None):
     py = sys.executable
     common = [f"ensemble={a.ensemble}", "logger=csv", *a.override]
     # the scene is prepared before the clock starts (a no-op when it is prepared already)
-    # the group of an override, with Hydra's + / ++ / ~ prefixes taken off (`+scene.generator.seed=1` is scene's)
-    prepare_overrides = [o for o in a.override if o.split("=")[0].lstrip("+~").split(".")[0] in PREPARE_GROUPS]
+    # Hydra's parser names an override's key without its + / ++ / ~ prefix (`+scene.generator.seed=1` is scene's)
+    parse = OverridesParser.create().parse_override
+    prepare_overrides = [o for o in a.override if parse(o).key_or_group.split(".")[0] in PREPARE_GROUPS]
     run_timed([py, "src/prepare.py", *prepare_overrides, f"hydra.run.dir={work / 'runs' / 'prepare'}"], env,
               work / "logs" / "prepare.log")
 

@@ -1,13 +1,14 @@
 """The Indoor-6 difficulty options of the synthetic generator (scene=synthetic_hard, docs/baseline.md).
 
 Each factor must change the rendered images in the intended direction and nothing else; with all of them off the
-generator must write the scene it wrote before the options existed (same files and cache hash, the same images up to
-rounding).
+generator must keep the default scene: the cache hashes recorded before the options existed, and the files, image and
+depth statistics of a small scene recorded with the options off.
 """
 
 from __future__ import annotations
 
 import warnings
+from collections import Counter
 from dataclasses import replace
 from pathlib import Path
 
@@ -42,10 +43,7 @@ def _fingerprint(root: Path) -> tuple[dict, list[float], list[float]]:
     """Files per suffix, mean grey value of each image, mean of each depth map's valid pixels (sorted names)."""
     from PIL import Image
 
-    files = [p for p in root.rglob("*") if p.is_file()]
-    counts: dict[str, int] = {}
-    for p in files:
-        counts[p.suffix] = counts.get(p.suffix, 0) + 1
+    counts = dict(Counter(p.suffix for p in root.rglob("*") if p.is_file()))
     images = [float(np.asarray(Image.open(p), dtype=np.float64).mean()) for p in sorted(root.rglob("*.jpg"))]
     depths = []
     for p in sorted((root / "s" / "depth").glob("*.npy")):
