@@ -1,17 +1,22 @@
 # @package _global_
 # The configuration whose accuracy we track on CPU: the quickstart's setup (640x352, 300 landmarks as 150 x 2,
 # 64 px patches, ImageNet-initialised EfficientNet-Lite0 with the cheaper stride surgery, the focal loss, 1-cell
-# heatmaps, quadratic sub-pixel peaks) trained for 16 epochs with the learning rate halved after 10: about
-# 25 minutes on 2 cores. Each value was chosen on the val session (docs/cpu_training.md).
+# heatmaps, quadratic sub-pixel peaks), its two parts as two heads on one shared backbone (model=sldstar_shared,
+# docs/speed.md), trained for 28 epochs with the learning rate halved after 18: about 25 minutes on 2 cores. Each
+# value was chosen on the val session (docs/cpu_training.md). The paper's two independent networks in the same
+# 2-core time (the recipe before): `architecture=sldstar trainer.max_epochs=16 optim.lr_step_epochs=10`.
 defaults:
   - quickstart
+  # one backbone for both parts: 1.7-1.8x less time a step than two networks, so 28 epochs cost what 16 epochs of
+  # two networks did; on the val session of seed 2: 95 / 65 % at 5 cm / 5 deg and 2 cm / 2 deg against 80 / 47.5 %
+  - override /model: sldstar_shared
 optim:
-  lr_step_epochs: 10         # halve once late in the CPU budget (official: every 40 of 200)
+  lr_step_epochs: 18         # halve once late in the CPU budget (official: every 40 of 200)
 trainer:
-  max_epochs: 16
-  # per member, a guard against a stalled machine, not a budget: 16 epochs take about 11 min here for SLD*, more
-  # while anything else shares the cores. Not in the ensemble key; done.json records a member it stopped, and a
-  # rerun with a larger guard trains it on.
+  max_epochs: 28
+  # per job, a guard against a stalled machine, not a budget: 28 epochs take about 23 min here, more while anything
+  # else shares the cores. Not in the ensemble key; done.json records a member it stopped, and a rerun with a larger
+  # guard trains it on.
   max_time: "00:04:00:00"
 # Chosen on the val sessions of two scenes (seeds 1 and 2) over cached detections (docs/cpu_training.md): with 16
 # epochs' sharper detections a 12 px threshold and weights v^3 localize 2.5-7.5 points more val images within
