@@ -18,9 +18,9 @@ trainer:
   # else shares the cores. Not in the ensemble key; done.json records a member it stopped, and a rerun with a larger
   # guard trains it on.
   max_time: "00:04:00:00"
-# Chosen on the val sessions of two scenes (seeds 1 and 2) over cached detections (docs/cpu_training.md): with 16
-# epochs' sharper detections a 12 px threshold and weights v^3 localize 2.5-7.5 points more val images within
-# 2 cm / 2 deg than the quickstart's 8 px and v^2.
+# Chosen on the val sessions of two scenes (seeds 1 and 2) over cached detections of the recipe before
+# (docs/cpu_training.md): with its 16 epochs' sharper detections a 12 px threshold and weights v^3 localize
+# 2.5-7.5 points more val images within 2 cm / 2 deg than the quickstart's 8 px and v^2; kept for the two heads.
 solver:
   ransac_threshold_px: 12
   weight_exponent: 3.0
