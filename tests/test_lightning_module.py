@@ -130,3 +130,24 @@ def test_validation_counts_every_detection_like_the_official_code(monkeypatch):
     assert logged["val/num_detections"] == 3.0  # every detection counts
     assert logged["val/median_angular_error_deg"] > 10.0  # the false ones' errors are in the median
     assert logged["val/false_detection_rate"] == 1.0 and logged["val/detection_rate"] == 0.5
+
+
+def test_validation_detection_rate_is_nan_when_no_val_image_has_a_visible_label(monkeypatch, caplog):
+    """visibility=sfm labels the training images only: a rate over zero visible labels is undefined, not 0."""
+    module = _module("focal", "sigmoid")
+    module.hparams.detection.update(threshold=0.3, window=3, method="window")
+    K = torch.tensor([[50.0, 0.0, 32.0], [0.0, 50.0, 32.0], [0.0, 0.0, 1.0]]).expand(1, 3, 3)
+    heat = torch.zeros(1, 1, 8, 8)
+    heat[0, 0, 4, 4] = 0.9
+    monkeypatch.setattr(module, "forward", lambda images: heat)
+    logged = {}
+    monkeypatch.setattr(module, "log_dict", lambda values, **_: logged.update(values))
+    batch = {"image": torch.zeros(1, 3, 64, 64), "visibility": torch.tensor([[0.5]]),  # inside, not labelled visible
+             "landmark_uv": torch.tensor([[[32.0, 32.0]]]), "landmarks_cam": torch.tensor([[[0.0, 0.0, 2.0]]]), "K": K}
+    with caplog.at_level("WARNING", logger="sldstar.models.lightning_module"):
+        for _ in range(2):
+            module.on_validation_epoch_start()
+            module.validation_step(batch, 0)
+            module.on_validation_epoch_end()
+    assert np.isnan(logged["val/detection_rate"]) and logged["val/num_detections"] == 1.0
+    assert sum("val/detection_rate is logged as NaN" in r.getMessage() for r in caplog.records) == 1  # once a run

@@ -14,6 +14,7 @@ the output stride and the detection settings.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import pickle
 
 import lightning as L
@@ -25,6 +26,8 @@ from sldstar.io_utils import ArtifactError, zip_problem
 from sldstar.localization.detections import DetectionConfig, extract_detections
 from sldstar.models import build_detector
 from sldstar.models.backbones import pretrained_mode
+
+log = logging.getLogger(__name__)
 
 
 class LandmarkDetectorModule(L.LightningModule):
@@ -74,6 +77,7 @@ class LandmarkDetectorModule(L.LightningModule):
         self._val_errors: list[torch.Tensor] = []
         self._val_counts = torch.zeros(4, dtype=torch.long)
         self.skipped_steps = 0
+        self._warned_no_visible_labels = False
 
     # --- inference ---------------------------------------------------------------------------
     def forward(self, images_B3HW: torch.Tensor) -> torch.Tensor:
@@ -180,9 +184,14 @@ class LandmarkDetectorModule(L.LightningModule):
         errors = torch.cat(self._val_errors) if self._val_errors else torch.zeros(0)
         median = float(errors.median()) if errors.numel() else 180.0
         visible, detected_visible, outside, detected_outside = (int(c) for c in self._val_counts)
+        if visible == 0 and not self._warned_no_visible_labels:
+            # visibility=sfm / sfm_depth label the training images only (SfM tracks): the val images have none
+            log.warning("no val image has a landmark labelled visible (labels that exist for training images only, "
+                        "as visibility=sfm or sfm_depth?): val/detection_rate is logged as NaN")
+            self._warned_no_visible_labels = True
         self.log_dict({
             "val/median_angular_error_deg": median,
-            "val/detection_rate": detected_visible / max(visible, 1),
+            "val/detection_rate": detected_visible / visible if visible else float("nan"),
             "val/false_detection_rate": detected_outside / max(outside, 1),
             "val/num_detections": float(errors.numel()),
         }, prog_bar=True)
