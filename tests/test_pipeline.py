@@ -267,6 +267,24 @@ def test_a_finished_member_with_an_equal_key_is_copied_not_trained(tiny_prepared
     assert member_key(two, tiny_prepared, ids, 0) != member_key(two, tiny_prepared, ids[::-1], 0)
 
 
+def test_trainer_settings_that_change_the_network_are_in_the_key_and_their_defaults_are_not(
+        tiny_prepared, tiny_overrides, tmp_path):
+    from sldstar.pipelines.members import ensemble_dir
+
+    def key_dir(*overrides):
+        return ensemble_dir(tiny_training(tiny_overrides, tmp_path, "ensemble=20x2", *overrides), tiny_prepared)
+
+    plain = key_dir()
+    # Lightning's defaults leave the key (and so the folders trained before these keys entered it) unchanged
+    assert key_dir("++trainer.fast_dev_run=false", "++trainer.accumulate_grad_batches=1",
+                   "++trainer.check_val_every_n_epoch=1", "++trainer.gradient_clip_val=null") == plain
+    # a one-batch debug run is not the full run of the same config; nor are other updates or validation epochs
+    for other in ("trainer=debug", "++trainer.accumulate_grad_batches=2", "++trainer.check_val_every_n_epoch=2",
+                  "++trainer.gradient_clip_val=1.0", "trainer.max_epochs=3"):
+        assert key_dir(other) != plain, other
+    assert key_dir("trainer.max_time=00:00:10:00") == plain  # a guard, recorded in done.json instead
+
+
 @pytest.mark.slow  # trains two members
 def test_a_random_partition_copies_nothing(tiny_prepared, tiny_ensemble, tiny_overrides, tmp_path, monkeypatch):
     """A random partition's parts are other landmarks than the default blocks of the finished 20x2 beside it: both

@@ -78,6 +78,14 @@ FitMember = Callable[[Path, str], Path]
 # data keys added after maps were trained, with the value that leaves the training as it was: left out of the key
 # at that value, so that the maps trained before they existed stay valid
 DATA_KEYS_OFF = {"exposure_stops": 0.0, "noise_std": 0.0}
+# the trainer keys that change the kept network (how long it trains, in what precision); not the guard max_time
+TRAINER_KEYS = ("max_epochs", "max_steps", "limit_train_batches", "precision")
+# trainer keys that also change it (fewer batches, other updates, other validation epochs choosing best.ckpt), left
+# out of the key at Lightning's default, with which the maps trained before they entered the key were trained:
+# without them a `trainer=debug` member (fast_dev_run, one batch) was reused by the full run of the same config
+TRAINER_KEYS_OFF = {"fast_dev_run": False, "accumulate_grad_batches": 1, "gradient_clip_val": None,
+                    "gradient_clip_algorithm": None, "limit_val_batches": 1.0, "check_val_every_n_epoch": 1,
+                    "val_check_interval": None, "min_epochs": None, "min_steps": None}
 
 
 def data_key(data: DictConfig) -> dict:
@@ -91,7 +99,7 @@ def ensemble_key(cfg: DictConfig, prepared: PreparedScene) -> dict:
     """Everything that changes the trained networks (see the module docstring)."""
     # not max_time: a guard that stopped a member is recorded in its done.json (see the module docstring)
     trainer = {k: v for k, v in _plain(cfg.trainer).items()
-               if k in ("max_epochs", "max_steps", "limit_train_batches", "precision")}
+               if k in TRAINER_KEYS or (k in TRAINER_KEYS_OFF and v != TRAINER_KEYS_OFF[k])}
     labels = prepared.visibility_paths.get(cfg.visibility.source)
     inputs = prepared.inputs
     read = {"landmarks": inputs.file(prepared.landmarks_path), "labels": inputs.file(labels),
