@@ -393,6 +393,7 @@ CONFIG_FAULTS = {
     "ensemble.member=7": "ensemble.member=7",
     "scene.num_landmarks=30": "ensemble=20x2: needs 40 landmarks (20 x 2) but scene.num_landmarks=30",
     "scene.selection.radius_decay=2": "scene.selection: radius_decay must lie in (0, 1)",
+    "++scene.selection.coverage_target=0": "scene.selection: coverage_target must be null or a positive number",
     "scene.tsdf.sdf_trunc=0.01": "scene.tsdf.sdf_trunc=0.01",
     "visibility.params.depth_tolerance_m=abc": "visibility.params.depth_tolerance_m='abc'",
     "partition.criterion=spectral": "partition.criterion='spectral'",

@@ -36,6 +36,25 @@ def test_selection_config_change_gives_new_landmark_file(tiny_prepared, tiny_ove
     assert path != tiny_prepared.landmarks_path and path.exists()
 
 
+def test_coverage_order_is_a_new_file_of_the_same_landmarks_and_null_keeps_the_old_one(tiny_prepared, tiny_overrides):
+    from omegaconf import OmegaConf
+
+    from sldstar.pipelines.prepare import landmark_stage
+    from sldstar.scene.indoor6 import read_landmarks
+
+    def stage(*overrides):
+        cfg = compose_config("prepare", [*tiny_overrides[:2], *overrides])
+        return landmark_stage(tiny_prepared.scene, OmegaConf.to_container(cfg.scene, resolve=True))[1]
+
+    # null is the official order and stays out of the hash: scenes prepared before the key keep their files
+    assert stage("++scene.selection.coverage_target=null") == tiny_prepared.landmarks_path
+    reordered = stage("++scene.selection.coverage_target=3")
+    assert reordered != tiny_prepared.landmarks_path
+    official, covered = read_landmarks(tiny_prepared.landmarks_path), read_landmarks(reordered)
+    assert sorted(map(tuple, official.tolist())) == sorted(map(tuple, covered.tolist()))
+    assert not np.array_equal(official, covered)
+
+
 def test_train_writes_ensemble_and_metrics(tiny_ensemble):
     from pathlib import Path
 

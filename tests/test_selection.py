@@ -13,6 +13,7 @@ from sldstar.landmarks import (
     PointStatistics,
     SelectionConfig,
     candidate_mask,
+    order_by_coverage,
     point_statistics,
     saliency_score,
     select_from_model,
@@ -224,6 +225,9 @@ def test_config_rejects_nonsense():
         SelectionConfig(radius_decay=1.0)
     with pytest.raises(LandmarkSelectionError, match="initial_radius"):
         SelectionConfig(initial_radius=0.0)
+    for target in (0, -3, 1.5, True):
+        with pytest.raises(LandmarkSelectionError, match="coverage_target"):
+            SelectionConfig(coverage_target=target)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -320,6 +324,55 @@ def test_select_from_model_composes_the_stages():
     scores = saliency_score(expected_stats, len(np.unique(session)))
     mask = candidate_mask(expected_stats, cfg)
     np.testing.assert_array_equal(indices, naive_greedy(xyz, scores, mask, 30, 2.0))
+
+
+def naive_coverage_order(selected, offsets, images, target):
+    """order_by_coverage as a plain loop over landmarks and image sets."""
+    seen = {int(p): set(images[offsets[p]:offsets[p + 1]].tolist()) for p in selected}
+    count: dict[int, int] = {}
+    left, order = [int(p) for p in selected], []
+    while left:
+        gains = [sum(count.get(i, 0) < target for i in seen[p]) for p in left]
+        best = left[gains.index(max(gains))]
+        order.append(best)
+        left.remove(best)
+        for i in seen[best]:
+            count[i] = count.get(i, 0) + 1
+    return np.array(order)
+
+
+def test_coverage_order_serves_the_images_with_few_landmarks_first():
+    # points 0 and 1 are seen in images 0-2 (twice in image 2: duplicates count once), point 2 in image 3 alone
+    offsets = np.array([0, 4, 7, 8])
+    images = np.array([0, 1, 2, 2, 0, 1, 2, 3])
+    selected = np.array([0, 1, 2])  # the official (spread, saliency) order
+    # one landmark an image is enough: once point 0 covers images 0-2, image 3 alone still gains
+    np.testing.assert_array_equal(order_by_coverage(selected, offsets, images, 1), [0, 2, 1])
+    # two an image: point 1 still serves three images, point 2 one
+    np.testing.assert_array_equal(order_by_coverage(selected, offsets, images, 2), [0, 1, 2])
+    # equal gains keep the selection order
+    np.testing.assert_array_equal(order_by_coverage(np.array([1, 0, 2]), offsets, images, 2), [1, 0, 2])
+
+
+@pytest.mark.parametrize("target", [1, 3, 10])
+def test_coverage_order_equals_naive_loop(target):
+    rng = np.random.default_rng(target)
+    xyz, offsets, images, R, t, session = random_model(rng, num_points=200, num_images=15, max_track=12)
+    selected = rng.permutation(200)[:60]
+    order = order_by_coverage(selected, offsets, images, target)
+    np.testing.assert_array_equal(order, naive_coverage_order(selected, offsets, images, target))
+    assert sorted(order.tolist()) == sorted(selected.tolist())
+
+
+def test_select_from_model_coverage_target_reorders_the_same_set():
+    rng = np.random.default_rng(11)
+    xyz, offsets, images, R, t, session = random_model(rng, num_points=400, num_images=20, max_track=12)
+    cfg = SelectionConfig(min_track_length=3, max_depth_mean=8.0, min_angular_span=0.05, initial_radius=2.0)
+    official, _ = select_from_model(xyz, offsets, images, R, t, session, 30, cfg)
+    cfg.coverage_target = 4
+    covered, _ = select_from_model(xyz, offsets, images, R, t, session, 30, cfg)
+    np.testing.assert_array_equal(covered, order_by_coverage(official, offsets, images, 4))
+    assert not np.array_equal(covered, official)
 
 
 def test_select_from_model_reports_each_filter():

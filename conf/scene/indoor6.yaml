@@ -15,6 +15,7 @@ selection:
   initial_radius: 5.0
   radius_decay: 0.5
   compat_angular_span: false
+  coverage_target: null        # K: order the landmarks so that each prefix covers the images evenly (not official; lost on val, docs/cpu_training.md)
 alignment:
   min_point_track_length: 50
   min_points_per_image: 20

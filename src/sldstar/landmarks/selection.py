@@ -81,6 +81,8 @@ class SelectionConfig:
     - ``initial_radius``: greedy exclusion radius of the first pass, metres.
     - ``radius_decay``: factor applied to the radius after each full pass (official: 0.5).
     - ``compat_angular_span``: True reproduces the official ray bug ``normalize(R_i^T (X - t_i))``.
+    - ``coverage_target``: None keeps the official order. A count K reorders the N selected landmarks so that each
+      prefix covers the SfM images evenly: :func:`order_by_coverage` (not official).
     """
 
     min_track_length: int = 25
@@ -90,8 +92,13 @@ class SelectionConfig:
     radius_decay: float = 0.5
     compat_angular_span: bool = False
     min_timespan: int = 1
+    coverage_target: int | None = None
 
     def __post_init__(self) -> None:
+        target = self.coverage_target
+        if target is not None and (isinstance(target, bool) or not isinstance(target, int | np.integer) or target < 1):
+            raise LandmarkSelectionError(f"coverage_target must be null or a positive number of landmarks per "
+                                         f"image, got {target!r}")
         if not self.initial_radius > 0 or not np.isfinite(self.initial_radius):
             raise LandmarkSelectionError(f"initial_radius must be a positive number of metres, "
                                          f"got {self.initial_radius!r}")
@@ -377,7 +384,40 @@ def select_from_model(xyz, track_offsets, track_images, R, t, session, num_landm
         counts = {"all points": len(stats), **{k: int(m.sum()) for k, m in masks.items()},
                   "all filters": int(candidates.sum())}
         raise NotEnoughLandmarkCandidatesError(num_landmarks, int(candidates.sum()), counts)
-    return select_landmarks(xyz, scores, candidates, num_landmarks, cfg), stats
+    selected = select_landmarks(xyz, scores, candidates, num_landmarks, cfg)
+    if cfg.coverage_target is not None:
+        selected = order_by_coverage(selected, track_offsets, track_images, cfg.coverage_target)
+    return selected, stats
+
+
+def order_by_coverage(selected, track_offsets, track_images, target: int) -> np.ndarray:
+    """Reorder ``selected`` (N,) SfM point indices so that every prefix covers the SfM images evenly; returns (N,).
+
+    Greedy on a saturating coverage: the next landmark is the one seen (by its SfM track) in the most images that
+    see fewer than ``target`` landmarks of those already ordered; ties keep the selection order. The set is the
+    same, so the first k landmarks still are a k-set (ensembles take prefixes), but images the spread-out
+    selection leaves with few landmarks get theirs first: the official order can leave an image that sees one
+    wall close up with a handful of the first 300 while open views see many more. Counting against the target
+    (not plain totals) stops images that already see enough from drawing more.
+    """
+    offsets = _int_array("track_offsets", track_offsets)
+    selected = _int_array("selected", selected)
+    images = _int_array("track_images", track_images)
+    num_images = int(images.max()) + 1 if len(images) else 0
+    seen = np.zeros((len(selected), num_images), dtype=bool)  # landmark x SfM image, duplicates merged
+    for row, point in enumerate(selected):
+        seen[row, images[offsets[point]:offsets[point + 1]]] = True
+    count = np.zeros(num_images, dtype=np.int64)  # landmarks ordered so far, per image
+    left = np.ones(len(selected), dtype=bool)
+    order = np.empty(len(selected), dtype=np.int64)
+    for k in range(len(selected)):
+        gain = (seen & (count < target)).sum(axis=1)
+        gain[~left] = -1
+        pick = int(np.argmax(gain))  # the first maximum: the earliest in selection order
+        order[k] = pick
+        left[pick] = False
+        count += seen[pick]
+    return selected[order]
 
 
 # ----------------------------------------------------------------------------------------------

@@ -209,8 +209,10 @@ def landmark_stage(scene: Indoor6Scene, scene_cfg: dict, inputs: SceneInputs | N
     inputs = inputs or SceneInputs(scene)
     num = int(scene_cfg["num_landmarks"])
     sel_cfg = SelectionConfig(**scene_cfg.get("selection", {}))
-    key = {"selection": _plain(scene_cfg.get("selection", {})), "num_landmarks": num, "model": inputs.model(),
-           "frames": inputs.frames}
+    # a key left at null (the official behaviour) stays out of the hash, so scenes prepared before it existed keep
+    # their landmark files
+    selection = {k: v for k, v in _plain(scene_cfg.get("selection", {})).items() if v is not None}
+    key = {"selection": selection, "num_landmarks": num, "model": inputs.model(), "frames": inputs.frames}
     inputs.save()
     tag = f"{scene_cfg.get('landmark_tag', '')}{config_hash(key)[:6]}"
     lm_path = scene.landmark_path(num, tag)

@@ -164,6 +164,11 @@ def run(cfg: DictConfig):
     coverage = part_coverage(visibility, parts, prepared.scene.split_indices("train"))
     log.info("partition %s: training images that see any of a member's landmarks: %s", cfg.partition.criterion,
              ", ".join(f"{100 * c:.0f} %" for c in coverage))
+    for split in ("train", "val"):
+        seen = visibility[: a * b][:, prepared.scene.split_indices(split)].sum(axis=0)
+        if seen.any():  # labels that exist for the training images only (visibility=sfm) have no val columns
+            log.info("%s images: %s of the ensemble's %d landmarks visible (median; 10th percentile %.0f, least %d)",
+                     split, f"{np.median(seen):.0f}", a * b, np.percentile(seen, 10), seen.min())
     out_dir = ensemble_dir(cfg, prepared)
     write_manifest(out_dir, cfg, prepared, parts, coverage)
     # the run and the ensemble carry the settings this config evaluates with (sldstar.localization.settings),
