@@ -400,13 +400,11 @@ def order_by_coverage(selected, track_offsets, track_images, target: int) -> np.
     wall close up with a handful of the first 300 while open views see many more. Counting against the target
     (not plain totals) stops images that already see enough from drawing more.
     """
-    offsets = _int_array("track_offsets", track_offsets)
     selected = _int_array("selected", selected)
     images = _int_array("track_images", track_images)
     num_images = int(images.max()) + 1 if len(images) else 0
-    seen = np.zeros((len(selected), num_images), dtype=bool)  # landmark x SfM image, duplicates merged
-    for row, point in enumerate(selected):
-        seen[row, images[offsets[point]:offsets[point + 1]]] = True
+    # landmark x SfM image (duplicates merged): the SfM-track labels with every SfM image its own frame
+    seen = sfm_visibility(selected, track_offsets, images, np.arange(num_images), num_images)
     count = np.zeros(num_images, dtype=np.int64)  # landmarks ordered so far, per image
     left = np.ones(len(selected), dtype=bool)
     order = np.empty(len(selected), dtype=np.int64)
