@@ -31,6 +31,7 @@ solver:                 # the keys of conf/solver/prosac.yaml (tests/test_evalua
   refine_loss: ???
   refine_scale_px: ???
   refine_iterations: ???
+  refine_threshold_factors: ???
   min_detections: ???
   seed: ???
   official_iterations: ???

@@ -12,6 +12,7 @@ from sldstar.localization.solver import (
     PoseResult,
     SolverConfig,
     SolverInputError,
+    _refine_reselecting,
     ransac_threshold_px,
     refine_pose_weighted,
     solve_pose,
@@ -258,6 +259,8 @@ def _unit(v):
         ({"weight_exponent": -1.0}, "weight_exponent"),
         ({"min_detections": 3}, "min_detections"),
         ({"ransac_iterations": 0}, "ransac_iterations"),
+        ({"refine_threshold_factors": [2.0, 3.0]}, "refine_threshold_factors"),
+        ({"refine_threshold_factors": [0.5]}, "refine_threshold_factors"),
     ],
 )
 def test_bad_config_raises(changes, match):
@@ -301,3 +304,32 @@ def test_reprojection_inliers_use_the_final_pose():
     projected, depth = project(xyz, result.R, result.t, K)
     expected = (np.linalg.norm(projected - uv, axis=1) < 4.0) & (depth > 0)
     np.testing.assert_array_equal(result.inliers, expected)
+
+
+def test_wider_inlier_thresholds_recover_the_near_landmarks_a_far_fitting_pose_misses():
+    """The failure seen on the synthetic val sessions: 20 far landmarks (5-7 m, 2 px noise, a narrow part of the
+    image) fit by a pose 15 cm off, at which the 12 near ones (1.5 m, 0.5 px noise) are 22-33 px away, outside the
+    12 px threshold. Refined on the far inliers, the pose stays at their optimum; re-selected at 4x, 3x, 2x, 1.5x the
+    threshold first, it takes the near ones back in."""
+    rng = np.random.default_rng(9)
+    far, near = 20, 12
+    depth = np.concatenate([rng.uniform(5.0, 7.0, far), rng.uniform(1.3, 1.7, near)])
+    pixels = np.concatenate([rng.uniform([270, 140], [370, 210], (far, 2)),
+                             rng.uniform([40, 40], [WIDTH - 40, HEIGHT - 40], (near, 2))])
+    xyz = (np.concatenate([pixels, np.ones((far + near, 1))], 1) @ np.linalg.inv(K).T) * depth[:, None]
+    noise = np.concatenate([np.full(far, 2.0), np.full(near, 0.5)])
+    uv = pixels + rng.normal(0.0, 1.0, pixels.shape) * noise[:, None]  # the true pose is the identity
+    weights, is_far = np.ones(far + near), np.arange(far + near) < far
+    R0, t0 = refine_pose_weighted(np.eye(3), np.zeros(3), uv, xyz, K, weights, is_far, loss="l2", iterations=100)
+    errors0 = np.linalg.norm(project(xyz, R0, t0, K)[0] - uv, axis=1)
+    threshold = 12.0
+    assert pose_error(R0, t0, np.eye(3), np.zeros(3))[1] > 0.1
+    assert np.all(errors0[is_far] < threshold) and np.all((errors0[~is_far] > threshold + 5)
+                                                          & (errors0[~is_far] < 4 * threshold))
+    results = {}
+    for factors in ([], [4.0, 3.0, 2.0, 1.5]):
+        cfg = SolverConfig(ransac_threshold_px=threshold, refine_threshold_factors=factors)
+        R, t, inliers = _refine_reselecting(R0, t0, uv, xyz, K, weights, errors0 < threshold, threshold, cfg)
+        results[len(factors)] = (pose_error(R, t, np.eye(3), np.zeros(3))[1], inliers.sum())
+    assert results[0][0] > 0.1 and results[0][1] == far  # the rounds at the threshold alone stay on the far fit
+    assert results[4][0] < 0.02 and results[4][1] == far + near

@@ -15,6 +15,9 @@ refine: true
 refine_loss: huber           # huber | cauchy | l2
 refine_scale_px: 2.0
 refine_iterations: 20
+# before the rounds at the RANSAC threshold, re-select the inliers at these multiples of it (widest first) and refine:
+# a minimal-sample pose that fits only the far landmarks finds the near ones again; [] = the rounds alone
+refine_threshold_factors: [4.0, 3.0, 2.0, 1.5]
 min_detections: 4
 seed: 0
 # The official baseline (method: official): 125 hypotheses, 1 - cos tolerance 1e-3, Huber f_scale 1e-3.

@@ -101,6 +101,7 @@ class EvaluationSettings:
                                           f"{list(TOP_KEYS)} and solver.{{{', '.join(solver_group_keys())}}}")
         detection = DetectionConfig(**{name: solver.pop(key) for key, name in DETECTION_KEYS.items()
                                        if key in solver})
+
         top = {k: d[k] for k in ("split", "inference", "max_images") if k in d}
         try:
             return cls(solver=SolverConfig(**solver), detection=detection, **top).validate()
@@ -164,7 +165,8 @@ def resolve_settings(folder: str | Path, overrides: Mapping | None = None) -> Ev
     """The settings to evaluate ``folder`` with: its recorded settings, with ``overrides`` on top.
 
     ``overrides`` has the layout of evaluation.json and holds only what the caller set (``{"solver": {"window":
-    5}}`` changes the window and nothing else). A folder that records no settings needs them all in
+    5}}`` changes the window and nothing else). A record without ``solver.refine_threshold_factors`` (written
+    before the key) is read as ``[]``, what those runs did, so that its figures come out again. A folder that records no settings needs them all in
     ``overrides``; otherwise EvaluationSettingsError says which are missing.
     """
     overrides = dict(overrides or {})
@@ -179,6 +181,9 @@ def resolve_settings(folder: str | Path, overrides: Mapping | None = None) -> Ev
                 "solver=prosac split=test inference=sequential")
         return EvaluationSettings.from_dict(overrides, "the requested settings")
     recorded, source = found
+    if "refine_threshold_factors" not in (recorded.get("solver") or {}):
+        # recorded before the key existed: those runs refined at the RANSAC threshold alone
+        recorded = {**recorded, "solver": {**(recorded.get("solver") or {}), "refine_threshold_factors": []}}
     merged = {**recorded, **{k: v for k, v in overrides.items() if k != "solver"},
               "solver": {**(recorded.get("solver") or {}), **(overrides.get("solver") or {})}}
     return EvaluationSettings.from_dict(merged, f"{source} with the requested changes")

@@ -8,8 +8,12 @@ and the solver uses them twice, as the paper does:
    top of that order (``method="prosac"``: OpenCV USAC with ``sampler=SAMPLING_PROSAC``, reprojection
    threshold in pixels);
 2. pose optimisation: :func:`refine_pose_weighted` minimises sum_d w_d * rho(||reprojection error_d||^2)
-   over the inliers (Levenberg-Marquardt on se(3), robust loss rho); the inliers are then re-selected
-   under the refined pose and the refinement repeated until they stop changing (at most 3 rounds).
+   over the inliers (Levenberg-Marquardt on se(3), robust loss rho). The inliers are first re-selected at
+   wider thresholds, f x the RANSAC threshold for each f of ``refine_threshold_factors`` (widest first), each
+   time followed by a refinement, then at the RANSAC threshold itself until they stop changing (at most 3
+   rounds): the shrinking threshold of LO-RANSAC's iterative least squares (Lebeda, Matas, Chum, "Fixing the
+   Locally Optimized RANSAC", BMVC 2012). A minimal-sample pose can fit the far landmarks and miss the near
+   ones by more than the threshold; refined on the far ones alone, it stays where it is.
 
 ``method="official"`` runs the official 3dv24 baseline instead (weighted-sampling P3P RANSAC in bearing
 space + scipy refinement, :mod:`sldstar.localization.p3p_official`). ``method="poselib"`` uses
@@ -38,6 +42,8 @@ REFINE_LOSSES = ("huber", "cauchy", "l2")
 MIN_CORRESPONDENCES = 4
 # Refine, re-select the inliers under the refined pose, and refine again until they stop changing.
 MAX_REFINE_ROUNDS = 3
+# Chosen on the val sessions of four synthetic scenes (docs/cpu_training.md, "The solver's inlier schedule").
+DEFAULT_REFINE_THRESHOLD_FACTORS = (4.0, 3.0, 2.0, 1.5)
 # Residual norm (pixels) charged to a point that a refinement step moves behind the camera, so that
 # such steps raise the cost and are rejected.
 _BEHIND_CAMERA_RESIDUAL_PX = 1e6
@@ -77,6 +83,9 @@ class SolverConfig:
         refine_loss: "huber", "cauchy" or "l2" on the reprojection-error norm.
         refine_scale_px: robust loss scale in pixels (Huber corner / Cauchy scale).
         refine_iterations: maximum Levenberg-Marquardt iterations.
+        refine_threshold_factors: the wider inlier thresholds, as factors of the RANSAC threshold, widest
+            first, at which the inliers are re-selected and the pose refined before the rounds at the threshold
+            itself ("prosac", "poselib"); empty: only those rounds (what every run before this key did).
         min_detections: fewer matches than this fail without trying (>= 4).
         seed: seed of the RANSAC random generators (same seed, same result).
         official_iterations: RANSAC hypotheses of the official baseline (125, no early exit).
@@ -95,6 +104,7 @@ class SolverConfig:
     refine_loss: str = "huber"
     refine_scale_px: float = 2.0
     refine_iterations: int = 20
+    refine_threshold_factors: list[float] = field(default_factory=lambda: list(DEFAULT_REFINE_THRESHOLD_FACTORS))
     min_detections: int = 4
     seed: int = 0
     official_iterations: int = p3p_official.OFFICIAL_ITERATIONS
@@ -132,6 +142,10 @@ class SolverConfig:
                 raise SolverInputError(f"solver.{name} must be >= 1, got {getattr(self, name)}")
         if self.refine_iterations < 0:
             raise SolverInputError(f"solver.refine_iterations must be >= 0, got {self.refine_iterations}")
+        factors = tuple(self.refine_threshold_factors)
+        if not all(f >= 1 for f in factors) or list(factors) != sorted(factors, reverse=True):
+            raise SolverInputError(f"solver.refine_threshold_factors must be factors >= 1 of the RANSAC threshold, "
+                                   f"widest first, got {list(factors)}")
         if self.min_detections < MIN_CORRESPONDENCES:
             raise SolverInputError(f"solver.min_detections must be >= {MIN_CORRESPONDENCES}, "
                                    f"got {self.min_detections}")
@@ -435,17 +449,10 @@ def solve_pose(uv_D2, xyz_D3, K, weights_D, cfg: SolverConfig | None = None) -> 
             R, t, inliers_s = ransac(uv_s, xyz_s, K, threshold, cfg)
             timings["ransac"] = time.perf_counter() - start
             start = time.perf_counter()
-            if not cfg.refine:
+            if cfg.refine:
+                R, t, inliers_s = _refine_reselecting(R, t, uv_s, xyz_s, K, weights, inliers_s, threshold, cfg)
+            else:
                 inliers_s = reprojection_errors(R, t, uv_s, xyz_s, K) < threshold
-            for _ in range(MAX_REFINE_ROUNDS if cfg.refine else 0):
-                R, t = refine_pose_weighted(R, t, uv_s, xyz_s, K, weights, inliers_s, cfg.refine_loss,
-                                            cfg.refine_scale_px, cfg.refine_iterations)
-                # The minimal-sample pose can miss true inliers; the refined pose finds them again.
-                updated = reprojection_errors(R, t, uv_s, xyz_s, K) < threshold
-                stable = np.array_equal(updated, inliers_s)
-                inliers_s = updated
-                if stable:
-                    break
             timings["refine"] = time.perf_counter() - start
     except _SolverFailure as failure:
         if cfg.method != "official":  # the official path records its own RANSAC time
@@ -460,6 +467,29 @@ def solve_pose(uv_D2, xyz_D3, K, weights_D, cfg: SolverConfig | None = None) -> 
     inliers[order] = inliers_s
     return PoseResult(success=True, R=R, t=t, inliers=inliers, num_inliers=int(inliers.sum()), reason="",
                       timings=timings)
+
+
+def _refine_reselecting(R: np.ndarray, t: np.ndarray, uv: np.ndarray, xyz: np.ndarray, K: np.ndarray,
+                        weights: np.ndarray, inliers: np.ndarray, threshold: float, cfg: SolverConfig):
+    """Refine the RANSAC pose, re-selecting its inliers (errors below f x ``threshold`` pixels for each f of
+    ``cfg.refine_threshold_factors``, then below ``threshold`` until they stop changing). Returns (R, t, inliers)."""
+    def refine(R_, t_, mask):
+        return refine_pose_weighted(R_, t_, uv, xyz, K, weights, mask, cfg.refine_loss, cfg.refine_scale_px,
+                                    cfg.refine_iterations)
+
+    for factor in cfg.refine_threshold_factors:
+        R, t = refine(R, t, reprojection_errors(R, t, uv, xyz, K) < factor * threshold)
+    if len(cfg.refine_threshold_factors):
+        inliers = reprojection_errors(R, t, uv, xyz, K) < threshold
+    for _ in range(MAX_REFINE_ROUNDS):
+        R, t = refine(R, t, inliers)
+        # The minimal-sample pose can miss true inliers; the refined pose finds them again.
+        updated = reprojection_errors(R, t, uv, xyz, K) < threshold
+        stable = np.array_equal(updated, inliers)
+        inliers = updated
+        if stable:
+            break
+    return R, t, inliers
 
 
 def _solve_official(uv: np.ndarray, xyz: np.ndarray, K: np.ndarray, weights: np.ndarray,
