@@ -16,6 +16,7 @@ run_dir: ???
 split: ???              # test | val | train
 inference: ???          # sequential | batched
 max_images: ???         # null: every image of the split
+landmarks: ???          # sfm (the points the networks were trained on) | retriangulated (from the ensemble's detections)
 solver:                 # the keys of conf/solver/prosac.yaml (tests/test_evaluation_settings.py keeps them equal)
   detection_threshold: ???
   detection_method: ???

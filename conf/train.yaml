@@ -33,6 +33,9 @@ resume: true            # a member with a finished checkpoint is skipped, an int
 ensemble:                # its size (name, landmarks_per_member, num_members) comes from the ensemble group
   member: null          # null: train every member in this job; k: train member k only (spread over a launcher)
   inference: sequential # sequential (low memory) | batched (all members as one computation)
+  # where the localizer takes each landmark's 3D point: sfm (the SfM point the networks were trained on; the paper) |
+  # retriangulated (from the ensemble's own detections in the train images, after training; docs/cpu_training.md)
+  landmarks: sfm
   runtime: torch        # torch (eager) | onnxruntime | openvino: who runs the networks (exported once per member)
   inference_precision: float32  # float32 | bfloat16 (torch, openvino) | int8 (onnxruntime, openvino); docs/speed.md
 prepare:

@@ -348,7 +348,9 @@ def test_a_truncated_predictions_cache_is_named_and_rebuilt(tiny_member, tmp_pat
     _, models, ens = tiny_member
     copy = tmp_path / "ens"
     shutil.copytree(ens, copy)
-    solver = {"solver": {"detection_threshold": 0.0}}  # changes to the settings the tiny member was evaluated with
+    # changes to the settings the tiny member was evaluated with; on the SfM points, so that the split's detections
+    # are the one cache
+    solver = {"solver": {"detection_threshold": 0.0}, "landmarks": "sfm"}
     first = evaluate_ensemble(copy, solver, out_dir=tmp_path / "a", progress=False)
     assert first["predictions_cached"] is False
     (cache,) = (copy / "predictions").glob("*.npz")
@@ -391,6 +393,8 @@ CONFIG_FAULTS = {
     "model.dilations=[0]": "model.dilations=[0]",
     "backbone.name=efficientnet_lite9": "backbone.name='efficientnet_lite9'",
     "ensemble.member=7": "ensemble.member=7",
+    "ensemble.landmarks=colmap": "ensemble.landmarks='colmap'",
+    "solver.refine_threshold_factors=[1.5,3]": "refine_threshold_factors must be factors >= 1",
     "scene.num_landmarks=30": "ensemble=20x2: needs 40 landmarks (20 x 2) but scene.num_landmarks=30",
     "scene.selection.radius_decay=2": "scene.selection: radius_decay must lie in (0, 1)",
     "++scene.selection.coverage_target=0": "scene.selection: coverage_target must be null or a positive number",

@@ -20,6 +20,11 @@ trainer:
   precision: 32-true
 # Chosen on the val session for these CPU-trained focal detectors (docs/cpu_training.md): val recall at
 # 5 cm / 5 deg 67.5 % against 2.5 % with the solver group's paper values (17-cell window, 4 px RANSAC threshold).
+ensemble:
+  # each landmark's point re-triangulated from the trained ensemble's detections in the train images (about 2 min of
+  # network time here): val of seeds 0 / 2 / 3 / 4 (cpu_reference) at 2 cm / 2 deg 74.4 % against 65.6 % on the SfM
+  # points, seed 0's quickstart 52.5 against 42.5 % (docs/cpu_training.md)
+  landmarks: retriangulated
 solver:
   detection_method: quadratic  # log-odds parabola vertex: 1.71 px against 1.94 for the 5-cell window (val, same member)
   window: 5

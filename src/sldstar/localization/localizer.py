@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -119,7 +120,9 @@ class Localizer:
     def from_run(cls, run_dir: str | Path, device: str = "cpu", runtime: str = "torch", precision: str = "float32",
                  **overrides) -> Localizer:
         """The ensemble of a run, training run or ensemble folder with the settings it was evaluated with
-        (sldstar.localization.settings). ``overrides`` replace single settings: ``detection_threshold``,
+        (sldstar.localization.settings), on the landmark points it was evaluated with (``landmarks``: the SfM
+        points, or re-triangulated ones, computed from the scene's train images if no evaluation wrote them yet).
+        ``overrides`` replace single settings: ``detection_threshold``,
         ``window``, ``detection_method``, ``inference``, and ``solver`` (a SolverConfig replaces the run's
         solver, a dict of SolverConfig fields changes those fields only). ``runtime`` / ``precision``: who
         runs the networks (torch | onnxruntime | openvino; float32 | bfloat16 | int8, sldstar.localization.runtime);
@@ -134,7 +137,18 @@ class Localizer:
         kwargs = {"solver": solver if isinstance(solver, SolverConfig) else settings.solver,
                   "detection_threshold": settings.detection.threshold, "window": settings.detection.window,
                   "detection_method": settings.detection.method, "inference": settings.inference, **overrides}
-        return cls(Ensemble.from_dir(find_ensemble_dir(run_dir), device, runtime, precision), **kwargs)
+        ensemble_dir = find_ensemble_dir(run_dir)
+        ensemble = Ensemble.from_dir(ensemble_dir, device, runtime, precision)
+        if settings.landmarks != "sfm":
+            # the points the run was evaluated with (computed once from the scene's train images, then read back)
+            from sldstar.pipelines.localize import landmark_positions
+            from sldstar.scene.indoor6 import Indoor6Scene
+
+            scene_entry = json.loads((ensemble_dir / "ensemble.json").read_text())["scene"]
+            ensemble.landmarks_xyz = landmark_positions(
+                ensemble, ensemble_dir, Indoor6Scene(scene_entry["root"], scene_entry["name"]), settings,
+                int(scene_entry["image_downsample"]), progress=False)
+        return cls(ensemble, **kwargs)
 
     def check_image(self, image) -> np.ndarray:
         """The image as uint8 (H, W, 3), converted where that is unambiguous (see :meth:`localize`)."""

@@ -15,7 +15,7 @@ of an ensemble folder, ``.hydra/config.yaml`` of a training run folder), which h
 
 ``evaluation.json`` has the layout of the Hydra config (the ``solver`` group flat, as in ``conf/solver/*.yaml``)::
 
-    {"split": "test", "inference": "sequential", "max_images": null,
+    {"split": "test", "inference": "sequential", "max_images": null, "landmarks": "sfm",
      "solver": {"detection_threshold": 0.3, "detection_method": "window", "window": 17, "method": "prosac", ...}}
 
 The image downsampling is not a choice of the evaluation: it is the ensemble's input size, recorded in its
@@ -41,7 +41,10 @@ from sldstar.localization.solver import SolverConfig
 SETTINGS_FILE = "evaluation.json"
 #: The solver group's keys that configure the detection (DetectionConfig), not the pose solver (SolverConfig).
 DETECTION_KEYS = {"detection_threshold": "threshold", "window": "window", "detection_method": "method"}
-TOP_KEYS = ("split", "inference", "max_images", "solver")
+TOP_KEYS = ("split", "inference", "max_images", "landmarks", "solver")
+#: Where the localizer takes each landmark's 3D point: the SfM point its network was trained on, or the point
+#: re-triangulated from the ensemble's own detections in the train images (sldstar.landmarks.retriangulation).
+LANDMARK_POSITIONS = ("sfm", "retriangulated")
 # Where a folder written before evaluation.json keeps its training config (same keys, other layout).
 _TRAIN_CONFIGS = ("config.yaml", ".hydra/config.yaml")
 
@@ -60,8 +63,10 @@ class EvaluationSettings:
     """Everything an evaluation of an ensemble depends on besides the ensemble and the scene.
 
     ``split``: the scene split evaluated; ``inference``: sequential | batched; ``max_images``: evaluate only the
-    first n images of the split (None: all); ``detection`` and ``solver``: the ``solver`` group. The defaults are
-    those of ``solver=prosac`` (the paper's values) on the full test split.
+    first n images of the split (None: all); ``landmarks``: one of LANDMARK_POSITIONS (config
+    ``ensemble.landmarks``; a record without it was evaluated on the SfM points); ``detection`` and ``solver``: the
+    ``solver`` group. The defaults are those of ``solver=prosac`` (the paper's values) on the SfM points of the full
+    test split.
     """
 
     solver: SolverConfig = field(default_factory=SolverConfig)
@@ -69,12 +74,15 @@ class EvaluationSettings:
     split: str = "test"
     inference: str = "sequential"
     max_images: int | None = None
+    landmarks: str = "sfm"
 
     def validate(self) -> EvaluationSettings:
         self.solver.validate()
         self.detection.validate()
         if self.inference not in INFERENCE_MODES:
             raise EvaluationSettingsError(f"inference must be one of {INFERENCE_MODES}, got {self.inference!r}")
+        if self.landmarks not in LANDMARK_POSITIONS:
+            raise EvaluationSettingsError(f"landmarks must be one of {LANDMARK_POSITIONS}, got {self.landmarks!r}")
         if self.max_images is not None and (int(self.max_images) != self.max_images or self.max_images < 1):
             raise EvaluationSettingsError(f"max_images must be a positive integer or null, got {self.max_images}")
         return self
@@ -87,7 +95,7 @@ class EvaluationSettings:
     def to_dict(self) -> dict:
         """The layout of evaluation.json and of the Hydra config."""
         return {"split": self.split, "inference": self.inference, "max_images": self.max_images,
-                "solver": self.solver_group()}
+                "landmarks": self.landmarks, "solver": self.solver_group()}
 
     @classmethod
     def from_dict(cls, d: Mapping, source: str = "settings") -> EvaluationSettings:
@@ -102,7 +110,7 @@ class EvaluationSettings:
         detection = DetectionConfig(**{name: solver.pop(key) for key, name in DETECTION_KEYS.items()
                                        if key in solver})
 
-        top = {k: d[k] for k in ("split", "inference", "max_images") if k in d}
+        top = {k: d[k] for k in TOP_KEYS if k != "solver" and k in d}
         try:
             return cls(solver=SolverConfig(**solver), detection=detection, **top).validate()
         except ValueError as err:
@@ -111,7 +119,7 @@ class EvaluationSettings:
     @classmethod
     def from_train_config(cls, cfg) -> EvaluationSettings:
         """The evaluation a training config asks for: its ``solver`` group, ``ensemble.inference``,
-        ``eval_split``."""
+        ``ensemble.landmarks``, ``eval_split``."""
         return cls.from_dict(_train_config_settings(cfg), "the training config")
 
     def write(self, folder: str | Path) -> Path:
@@ -125,6 +133,7 @@ def _train_config_settings(cfg) -> dict:
     """The evaluation settings of a (plain or OmegaConf) train config, in the layout of evaluation.json."""
     cfg = OmegaConf.create(cfg) if not OmegaConf.is_config(cfg) else cfg
     return {"split": cfg.eval_split, "inference": cfg.ensemble.inference,
+            "landmarks": cfg.ensemble.get("landmarks", "sfm"),  # a config from before the key: the SfM points
             "solver": OmegaConf.to_container(cfg.solver, resolve=True)}
 
 

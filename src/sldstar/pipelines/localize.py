@@ -13,7 +13,7 @@ Outputs in the output folder (the Hydra run dir):
   includes resizing to the network input) and ``time_per_image_s`` (median of their per-image sum),
   ``model_size_mb`` (fp32 weights of all members), ``checkpoint_size_mb`` (files on disk), ``peak_memory_mb``,
   ``predictions_cached``, ``timed_images`` (the images the times are medians over: all, or RETIME_IMAGES for
-  cached detections), the settings used (``split``, ``inference``, ``solver``), ``runtime`` /
+  cached detections), the settings used (``split``, ``inference``, ``landmarks``, ``solver``), ``runtime`` /
   ``inference_precision`` (who ran the networks) and ``export_size_mb`` (its exported files; 0 for torch).
 - ``evaluation.json`` (the settings used) and ``ensemble_dir.txt``: the folder is a run folder that
   ``localize.py run_dir=`` evaluates again with the same settings.
@@ -25,7 +25,8 @@ Detections are cached in ``<ensemble>/predictions/<hash>.npz``, keyed by the che
 (SHA-256, recorded in done.json and the scene's digest records), the frames' intrinsics and the detection settings;
 a solver-only change (weight exponent, thresholds) re-solves from the cache, running the networks only on
 RETIME_IMAGES images to time them in this job. A cache that cannot be read back, or does not hold the arrays this
-evaluation needs, is rebuilt with a warning naming it.
+evaluation needs, is rebuilt with a warning naming it. With ``landmarks=retriangulated`` the landmarks' points
+are re-triangulated once from the ensemble's detections in the train images (:func:`landmark_positions`).
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ from sldstar.data import image_cache  # called through the module: tests time a 
 from sldstar.evaluation.metrics import detection_metrics, localization_metrics, pose_errors
 from sldstar.geometry import matrix_to_quat_wxyz, project
 from sldstar.io_utils import array_hash, atomic_path, atomic_write_text, config_hash, zip_problem
+from sldstar.landmarks import retriangulation
 from sldstar.localization.detections import detection_weights
 from sldstar.localization.ensemble import ENSEMBLE_POINTER, Ensemble, find_ensemble_dir
 from sldstar.localization.settings import DETECTION_KEYS, TOP_KEYS, EvaluationSettings, resolve_settings
@@ -71,6 +73,7 @@ def resolve_device(device: str) -> str:
 
 
 RETIME_IMAGES = 8  # images re-timed when the detections come from the cache
+RETRIANGULATION_SPLIT = "train"  # the posed mapping images the landmarks are re-triangulated from
 
 
 def predict(ensemble, ensemble_dir: Path, scene, frame_ids: np.ndarray, detection: dict, inference: str,
@@ -83,17 +86,7 @@ def predict(ensemble, ensemble_dir: Path, scene, frame_ids: np.ndarray, detectio
     Cached detections are re-timed on a few images rather than trusting the stored times: those were measured
     whenever the cache was written (another process, maybe a busy machine), and a sweep's time axis must compare
     jobs measured under the same conditions."""
-    ckpts = sorted(ensemble_dir.glob("member_*/best.ckpt"))
-    digests = FileDigests(scene.scene_dir / DIGESTS_FILE)
-    frames = [scene.frames[i] for i in frame_ids]
-    key = {"checkpoints": [[p.parent.name, checkpoint_digest(p)] for p in ckpts],
-           "frames": [f.name for f in frames], "images": [digests.digest(scene.image_path(f.name)) for f in frames],
-           "intrinsics": array_hash(np.array([[f.width, f.height, *f.K.ravel()] for f in frames])),
-           "detection": detection, "downsample": downsample, "scene": str(scene.scene_dir)}
-    digests.save()
-    if (ensemble.runtime, ensemble.precision) != ("torch", "float32"):  # (the key caches were written with before)
-        key["runtime"] = [ensemble.runtime, ensemble.precision]
-    cache = ensemble_dir / "predictions" / f"{config_hash(key)}.npz"
+    cache = predictions_cache(ensemble, ensemble_dir, scene, frame_ids, detection, downsample)
     out = _read_predictions(cache, len(frame_ids), len(ensemble.landmark_ids)) if use_cache else None
     if out is not None:
         timed = _run_networks(ensemble, scene, frame_ids[:RETIME_IMAGES], detection, inference, downsample,
@@ -106,6 +99,60 @@ def predict(ensemble, ensemble_dir: Path, scene, frame_ids: np.ndarray, detectio
         np.savez(tmp, **{k: v for k, v in out.items() if not k.startswith("time_")})
     out["cached"] = False
     return out
+
+
+def predictions_cache(ensemble, ensemble_dir: Path, scene, frame_ids: np.ndarray, detection: dict,
+                      downsample: int) -> Path:
+    """Where :func:`predict` keeps these detections: ``<ensemble>/predictions/<hash>.npz``, the hash of the
+    checkpoints' and images' content, the frames' intrinsics, the detection settings and the runtime."""
+    ckpts = sorted(ensemble_dir.glob("member_*/best.ckpt"))
+    digests = FileDigests(scene.scene_dir / DIGESTS_FILE)
+    frames = [scene.frames[i] for i in frame_ids]
+    key = {"checkpoints": [[p.parent.name, checkpoint_digest(p)] for p in ckpts],
+           "frames": [f.name for f in frames], "images": [digests.digest(scene.image_path(f.name)) for f in frames],
+           "intrinsics": array_hash(np.array([[f.width, f.height, *f.K.ravel()] for f in frames])),
+           "detection": detection, "downsample": downsample, "scene": str(scene.scene_dir)}
+    digests.save()
+    if (ensemble.runtime, ensemble.precision) != ("torch", "float32"):  # (the key caches were written with before)
+        key["runtime"] = [ensemble.runtime, ensemble.precision]
+    return ensemble_dir / "predictions" / f"{config_hash(key)}.npz"
+
+
+def landmark_positions(ensemble, ensemble_dir: Path, scene, settings: EvaluationSettings, downsample: int,
+                       progress: bool = True) -> np.ndarray:
+    """(N, 3) the points the localizer uses for the ensemble's landmarks, in ``ensemble.landmark_ids`` order, as
+    ``settings.landmarks`` says: the members' SfM points, or those re-triangulated from the ensemble's detections
+    in the scene's train images (sldstar.landmarks.retriangulation), kept in
+    ``<ensemble>/landmarks/retriangulated-<hash>.npz`` (the hash of those detections' cache and the method's
+    constants), so that only the first evaluation runs the networks on the train images."""
+    if settings.landmarks == "sfm":
+        return ensemble.landmarks_xyz
+    detection = {k: settings.solver_group()[k] for k in DETECTION_KEYS}
+    frame_ids = scene.split_indices(RETRIANGULATION_SPLIT)
+    detections = predictions_cache(ensemble, ensemble_dir, scene, frame_ids, detection, downsample)
+    key = {"detections": detections.stem, "gate_px": retriangulation.GATE_PX,
+           "scale_px": retriangulation.HUBER_SCALE_PX, "min_views": retriangulation.MIN_VIEWS}
+    path = ensemble_dir / "landmarks" / f"retriangulated-{config_hash(key)}.npz"
+    if path.is_file() and zip_problem(path) is None:
+        with np.load(path) as z:
+            if np.array_equal(z["landmark_ids"], ensemble.landmark_ids):
+                return z["xyz"]
+        log.warning("%s: re-triangulated landmarks of other landmark ids; rebuilt", path)
+    log.info("re-triangulating %d landmarks from the ensemble's detections in %d %s images",
+             len(ensemble.landmark_ids), len(frame_ids), RETRIANGULATION_SPLIT)
+    pred = predict(ensemble, ensemble_dir, scene, frame_ids, detection, settings.inference, downsample,
+                   progress=progress)
+    R, t = scene.poses(frame_ids)
+    result = retriangulation.retriangulate(ensemble.landmarks_xyz, pred["uv"], pred["detected"], R, t, pred["K"])
+    moved = np.linalg.norm(result.xyz - ensemble.landmarks_xyz, axis=1)[result.num_views > 0]
+    log.info("re-triangulated %d of %d landmarks (median %.0f detections each), moved by a median %.1f cm "
+             "(90th percentile %.1f cm)", len(moved), len(result.xyz),
+             np.median(result.num_views[result.num_views > 0]) if len(moved) else 0,
+             100 * np.median(moved) if len(moved) else 0, 100 * np.percentile(moved, 90) if len(moved) else 0)
+    with atomic_path(path) as tmp:
+        np.savez(tmp, xyz=result.xyz, num_views=result.num_views, landmark_ids=ensemble.landmark_ids,
+                 sfm_xyz=ensemble.landmarks_xyz)
+    return result.xyz
 
 
 PREDICTION_SHAPES = {"peak": ("n", "N"), "uv": ("n", "N", 2), "detected": ("n", "N"), "K": ("n", 3, 3)}
@@ -202,7 +249,8 @@ def evaluate_ensemble(run_dir, settings: EvaluationSettings | dict | None = None
     if ensemble.device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
     pred = predict(ensemble, ensemble_dir, scene, frame_ids, detection, inference, downsample, use_cache, progress)
-    ids, xyz_all = ensemble.landmark_ids, ensemble.landmarks_xyz
+    ids = ensemble.landmark_ids
+    xyz_all = landmark_positions(ensemble, ensemble_dir, scene, settings, downsample, progress)
     truly_visible = exact_visibility_of_frames(scene, xyz_all, frame_ids)  # (N, n), or None without ground truth
     n = len(frame_ids)
     R_est, t_est = np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan)
@@ -259,7 +307,8 @@ def evaluate_ensemble(run_dir, settings: EvaluationSettings | dict | None = None
         # training peak may dominate it. Run localize.py for the inference-only figure.
         "peak_memory_from_earlier_work": bool(ensemble.device.type != "cuda" and peak_rss_mb <= rss_before / 1024.0),
         "predictions_cached": bool(pred["cached"]),
-        "max_images": settings.max_images, "solver": settings.solver_group(), "ensemble_dir": str(ensemble_dir),
+        "max_images": settings.max_images, "landmarks": settings.landmarks, "solver": settings.solver_group(),
+        "ensemble_dir": str(ensemble_dir),
     })
     write_evaluation(out_dir, metrics, [scene.image_names[j] for j in frame_ids], success, rot_err, trans_err,
                      num_det, num_inl, R_est, t_est)

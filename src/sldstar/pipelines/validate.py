@@ -310,11 +310,12 @@ def _ensemble(c: _Checker, ens, scene, vis) -> None:
     # torch / Lightning / timm: imported inside the check (see the note at the top)
     from sldstar.localization.ensemble import INFERENCE_MODES
     from sldstar.localization.runtime import PRECISIONS, RUNTIMES, SUPPORTED
+    from sldstar.localization.settings import LANDMARK_POSITIONS
 
     ens = c.table("ensemble", ens, {
         "name": text(), "landmarks_per_member": integer(1), "num_members": integer(1),
         "member": optional(integer(0)), "inference": choice(INFERENCE_MODES), "runtime": choice(RUNTIMES),
-        "inference_precision": choice(PRECISIONS)},
+        "inference_precision": choice(PRECISIONS), "landmarks": choice(LANDMARK_POSITIONS)},
         required=("name", "landmarks_per_member", "num_members"))
     runtime, precision = ens.get("runtime", "torch"), ens.get("inference_precision", "float32")
     if runtime in SUPPORTED and precision in PRECISIONS and precision not in SUPPORTED[runtime]:
@@ -462,9 +463,11 @@ def _top_level(task: str) -> dict[str, Check]:
         # torch / Lightning / timm: imported inside the check (see the note at the top)
         from sldstar.localization.ensemble import INFERENCE_MODES
         from sldstar.localization.runtime import PRECISIONS, RUNTIMES
+        from sldstar.localization.settings import LANDMARK_POSITIONS
 
         return {**seed, "run_dir": text(), "split": choice((*SPLITS, "all")), "inference": choice(INFERENCE_MODES),
                 "device": text(), "batch_size": integer(1), "max_images": optional(integer(1)),
+                "landmarks": choice(LANDMARK_POSITIONS),
                 "runtime": choice(RUNTIMES), "inference_precision": choice(PRECISIONS)}
     return {**seed, "resume": boolean(), "evaluate": boolean(), "eval_split": choice((*SPLITS, "all"))}
 
