@@ -67,9 +67,10 @@ def test_shapes_that_do_not_agree_are_named():
 
 
 def test_an_evaluation_on_retriangulated_landmarks_keeps_them_and_the_localizer_uses_them(tiny_ensemble, tmp_path,
-                                                                                         monkeypatch):
+                                                                                         monkeypatch, caplog):
     """landmarks=retriangulated: the first evaluation writes <ensemble>/landmarks/retriangulated-<hash>.npz and
-    records the setting; a second one and Localizer.from_run read that file instead of triangulating again."""
+    records the setting; a second one and Localizer.from_run read that file instead of triangulating again; a cut
+    file is named and rebuilt."""
     from sldstar.localization.localizer import Localizer
     from sldstar.localization.settings import resolve_settings
     from sldstar.pipelines.localize import evaluate_ensemble
@@ -96,6 +97,13 @@ def test_an_evaluation_on_retriangulated_landmarks_keeps_them_and_the_localizer_
     again = evaluate_ensemble(tmp_path / "first", out_dir=tmp_path / "again", progress=False)
     assert json.loads((tmp_path / "again" / "evaluation.json").read_text())["landmarks"] == "retriangulated"
     np.testing.assert_array_equal(Localizer.from_run(tmp_path / "again").ensemble.landmarks_xyz, kept)
+    monkeypatch.undo()
+    files[0].write_bytes(files[0].read_bytes()[:100])  # an interrupted write: named and rebuilt
+    caplog.set_level("WARNING", logger="sldstar")
+    evaluate_ensemble(tmp_path / "first", out_dir=tmp_path / "rebuilt", progress=False)
+    assert f"{files[0]}: re-triangulated landmarks" in caplog.text
+    with np.load(files[0]) as z:
+        np.testing.assert_array_equal(z["xyz"], xyz)
     on_sfm = evaluate_ensemble(ensemble_dir, {"landmarks": "sfm"}, out_dir=tmp_path / "sfm", progress=False)
     assert on_sfm["landmarks"] == "sfm"
     np.testing.assert_array_equal(Localizer.from_run(tmp_path / "sfm").ensemble.landmarks_xyz, sfm)

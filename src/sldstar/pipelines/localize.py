@@ -133,22 +133,29 @@ def landmark_positions(ensemble, ensemble_dir: Path, scene, settings: Evaluation
     key = {"detections": detections.stem, "gate_px": retriangulation.GATE_PX,
            "scale_px": retriangulation.HUBER_SCALE_PX, "min_views": retriangulation.MIN_VIEWS}
     path = ensemble_dir / "landmarks" / f"retriangulated-{config_hash(key)}.npz"
-    if path.is_file() and zip_problem(path) is None:
-        with np.load(path) as z:
-            if np.array_equal(z["landmark_ids"], ensemble.landmark_ids):
-                return z["xyz"]
-        log.warning("%s: re-triangulated landmarks of other landmark ids; rebuilt", path)
+    if path.is_file():
+        problem = zip_problem(path)
+        if problem is None:
+            with np.load(path) as z:
+                if np.array_equal(z["landmark_ids"], ensemble.landmark_ids):
+                    return z["xyz"]
+            problem = "holds other landmark ids"
+        log.warning("%s: re-triangulated landmarks %s; rebuilt", path, problem)
     log.info("re-triangulating %d landmarks from the ensemble's detections in %d %s images",
              len(ensemble.landmark_ids), len(frame_ids), RETRIANGULATION_SPLIT)
     pred = predict(ensemble, ensemble_dir, scene, frame_ids, detection, settings.inference, downsample,
                    progress=progress)
     R, t = scene.poses(frame_ids)
     result = retriangulation.retriangulate(ensemble.landmarks_xyz, pred["uv"], pred["detected"], R, t, pred["K"])
-    moved = np.linalg.norm(result.xyz - ensemble.landmarks_xyz, axis=1)[result.num_views > 0]
-    log.info("re-triangulated %d of %d landmarks (median %.0f detections each), moved by a median %.1f cm "
-             "(90th percentile %.1f cm)", len(moved), len(result.xyz),
-             np.median(result.num_views[result.num_views > 0]) if len(moved) else 0,
-             100 * np.median(moved) if len(moved) else 0, 100 * np.percentile(moved, 90) if len(moved) else 0)
+    moved = result.num_views > 0
+    if moved.any():
+        shift_cm = 100 * np.linalg.norm(result.xyz - ensemble.landmarks_xyz, axis=1)[moved]
+        log.info("re-triangulated %d of %d landmarks (median %.0f detections each), moved by a median %.1f cm "
+                 "(90th percentile %.1f cm)", moved.sum(), len(moved), np.median(result.num_views[moved]),
+                 np.median(shift_cm), np.percentile(shift_cm, 90))
+    else:
+        log.warning("no landmark has %d detections near its SfM point in the %s images: the SfM points are kept",
+                    retriangulation.MIN_VIEWS, RETRIANGULATION_SPLIT)
     with atomic_path(path) as tmp:
         np.savez(tmp, xyz=result.xyz, num_views=result.num_views, landmark_ids=ensemble.landmark_ids,
                  sfm_xyz=ensemble.landmarks_xyz)
