@@ -94,7 +94,7 @@ def test_an_evaluation_on_retriangulated_landmarks_keeps_them_and_the_localizer_
         raise AssertionError("re-triangulated again instead of reading the kept points")
 
     monkeypatch.setattr(retriangulation, "retriangulate", no_second_triangulation)
-    again = evaluate_ensemble(tmp_path / "first", out_dir=tmp_path / "again", progress=False)
+    evaluate_ensemble(tmp_path / "first", out_dir=tmp_path / "again", progress=False)
     assert json.loads((tmp_path / "again" / "evaluation.json").read_text())["landmarks"] == "retriangulated"
     np.testing.assert_array_equal(Localizer.from_run(tmp_path / "again").ensemble.landmarks_xyz, kept)
     monkeypatch.undo()

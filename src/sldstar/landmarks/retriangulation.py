@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from sldstar.geometry import project
+from sldstar.geometry import project_many
 
 # Chosen on the val sessions (docs/cpu_training.md): 3 / 5 / 8 / 12 px gates, 5 px the best.
 GATE_PX = 5.0
@@ -56,8 +56,7 @@ def retriangulate(xyz_N3: np.ndarray, uv_nN2: np.ndarray, detected_nN: np.ndarra
         raise ValueError(f"retriangulate: xyz {xyz_N3.shape}, uv {uv_nN2.shape}, detected {detected_nN.shape}, "
                          f"{len(R_n33)} / {len(t_n3)} / {len(K_n33)} poses / translations / intrinsics do not agree "
                          "(expected (N, 3), (n, N, 2), (n, N) and n each)")
-    projected = np.stack([project(xyz_N3, R_n33[i], t_n3[i], K_n33[i])[0] for i in range(n)])  # (n, N, 2)
-    depth = np.einsum("nij,Nj->nNi", R_n33, xyz_N3)[..., 2] + t_n3[:, None, 2]
+    projected, depth = project_many(xyz_N3, R_n33, t_n3, K_n33)  # (n, N, 2), (n, N)
     near = np.linalg.norm(projected - uv_nN2, axis=2) < gate_px
     use = np.asarray(detected_nN, dtype=bool) & near & (depth > 0) & np.isfinite(uv_nN2).all(2)
     xyz = xyz_N3.copy()
@@ -67,9 +66,7 @@ def retriangulate(xyz_N3: np.ndarray, uv_nN2: np.ndarray, detected_nN: np.ndarra
         R, t, K, uv = R_n33[rows], t_n3[rows], K_n33[rows], uv_nN2[rows, k]
 
         def residuals(X, R=R, t=t, K=K, uv=uv):
-            cam = np.einsum("nij,j->ni", R, X) + t
-            pix = np.einsum("nij,nj->ni", K, cam)
-            return (pix[:, :2] / pix[:, 2:3] - uv).ravel()
+            return (project_many(X[None], R, t, K)[0][:, 0] - uv).ravel()
 
         xyz[k] = least_squares(residuals, xyz_N3[k], loss="huber", f_scale=scale_px).x
         num_views[k] = len(rows)

@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -141,13 +140,11 @@ class Localizer:
         ensemble = Ensemble.from_dir(ensemble_dir, device, runtime, precision)
         if settings.landmarks != "sfm":
             # the points the run was evaluated with (computed once from the scene's train images, then read back)
-            from sldstar.pipelines.localize import landmark_positions
-            from sldstar.scene.indoor6 import Indoor6Scene
+            from sldstar.pipelines.localize import ensemble_scene, landmark_positions
 
-            scene_entry = json.loads((ensemble_dir / "ensemble.json").read_text())["scene"]
-            ensemble.landmarks_xyz = landmark_positions(
-                ensemble, ensemble_dir, Indoor6Scene(scene_entry["root"], scene_entry["name"]), settings,
-                int(scene_entry["image_downsample"]), progress=False)
+            scene, downsample = ensemble_scene(ensemble_dir)
+            ensemble.landmarks_xyz = landmark_positions(ensemble, ensemble_dir, scene, settings, downsample,
+                                                        progress=False)
         return cls(ensemble, **kwargs)
 
     def check_image(self, image) -> np.ndarray:

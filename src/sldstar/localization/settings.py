@@ -175,8 +175,8 @@ def resolve_settings(folder: str | Path, overrides: Mapping | None = None) -> Ev
 
     ``overrides`` has the layout of evaluation.json and holds only what the caller set (``{"solver": {"window":
     5}}`` changes the window and nothing else). A record without ``solver.refine_threshold_factors`` (written
-    before the key) is read as ``[]``, what those runs did, so that its figures come out again. A folder that records no settings needs them all in
-    ``overrides``; otherwise EvaluationSettingsError says which are missing.
+    before the key) is read as ``[]``, what those runs did, so that its figures come out again. A folder that
+    records no settings needs them all in ``overrides``; otherwise EvaluationSettingsError says which are missing.
     """
     overrides = dict(overrides or {})
     found = recorded_settings(folder)

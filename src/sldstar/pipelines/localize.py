@@ -118,6 +118,12 @@ def predictions_cache(ensemble, ensemble_dir: Path, scene, frame_ids: np.ndarray
     return ensemble_dir / "predictions" / f"{config_hash(key)}.npz"
 
 
+def ensemble_scene(ensemble_dir: Path):
+    """The scene an ensemble was trained on and its image downsampling, as its ``ensemble.json`` records them."""
+    entry = json.loads((Path(ensemble_dir) / "ensemble.json").read_text())["scene"]
+    return Indoor6Scene(entry["root"], entry["name"]), int(entry["image_downsample"])
+
+
 def landmark_positions(ensemble, ensemble_dir: Path, scene, settings: EvaluationSettings, downsample: int,
                        progress: bool = True) -> np.ndarray:
     """(N, 3) the points the localizer uses for the ensemble's landmarks, in ``ensemble.landmark_ids`` order, as
@@ -244,9 +250,7 @@ def evaluate_ensemble(run_dir, settings: EvaluationSettings | dict | None = None
         settings = resolve_settings(run_dir, settings)
     cfg, split, inference = settings.solver, settings.split, settings.inference
     detection = {k: settings.solver_group()[k] for k in DETECTION_KEYS}  # the keys of the predictions cache
-    manifest = json.loads((ensemble_dir / "ensemble.json").read_text())
-    scene = Indoor6Scene(manifest["scene"]["root"], manifest["scene"]["name"])
-    downsample = int(manifest["scene"]["image_downsample"])
+    scene, downsample = ensemble_scene(ensemble_dir)
     frame_ids = scene.split_indices(split)
     if settings.max_images:
         frame_ids = frame_ids[:settings.max_images]
