@@ -18,7 +18,7 @@ import yaml
 from conftest import CONF
 
 from sldstar.scene.synthetic import SyntheticSceneConfig, generate_scene, scene_config_hash
-from sldstar.scene.synthetic.config import DIFFICULTY_FIELDS
+from sldstar.scene.synthetic.config import DIFFICULTY_FIELDS, OPTIONAL_FIELDS, SyntheticConfigError
 from sldstar.scene.synthetic.generate import _build_textures, _rng, intrinsics_matrix_of
 from sldstar.scene.synthetic.lighting import SessionLighting, sample_session_lighting
 from sldstar.scene.synthetic.render import Raycaster, Renderer, pixel_rays
@@ -34,7 +34,8 @@ STABLE = dict(num_rooms=2, num_train_sessions=2, num_val_sessions=1, num_test_se
               images_per_eval_session=2, width=160, height=120, texels_per_metre=60, furniture_per_room=[3, 5],
               sfm="oracle", oracle_num_points=500)
 STABLE_FILES = {".txt": 23, ".npy": 10, ".jpg": 10, ".json": 6, ".bin": 5, ".ply": 1, ".pkl": 1}
-STABLE_IMAGE_MEANS = [106.27, 99.68, 71.71, 111.25, 92.99, 89.43, 82.93, 90.16, 84.16, 78.25]  # grey levels, sorted names
+# grey levels, sorted names
+STABLE_IMAGE_MEANS = [106.27, 99.68, 71.71, 111.25, 92.99, 89.43, 82.93, 90.16, 84.16, 78.25]
 STABLE_DEPTH_MEANS = [2.3457, 1.0094, 2.1165, 1.9034, 1.9422, 2.4829, 1.043, 2.2337, 1.0903, 2.3809]  # metres
 DEFAULT_HASHES = {0: "1312ddfa7c728275", 1: "35ea7f37e2c2dad8"}  # scenes generated before the options existed
 
@@ -56,7 +57,7 @@ def test_difficulties_off_keep_the_default_scene_and_its_cache_hash(tmp_path):
     for seed, digest in DEFAULT_HASHES.items():
         assert scene_config_hash(SyntheticSceneConfig(seed=seed)) == digest
     cfg = SyntheticSceneConfig()
-    assert all(getattr(cfg, f) == SyntheticSceneConfig.__dataclass_fields__[f].default for f in DIFFICULTY_FIELDS)
+    assert all(getattr(cfg, f) == SyntheticSceneConfig.__dataclass_fields__[f].default for f in OPTIONAL_FIELDS)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*ORACLE SfM.*")
         generate_scene(SyntheticSceneConfig(**STABLE), tmp_path, "s", progress=False)
@@ -205,6 +206,45 @@ def test_light_difficulties_switch_lamps_off_and_make_the_test_session_an_evenin
     assert test.ambient == pytest.approx(0.1 * plain_test.ambient)
     assert test.exposure == pytest.approx(10 * plain_test.exposure, rel=1e-6)  # the camera compensates
     assert set(plain_test.to_dict()) == {"session_id", "split", "ambient", "ambient_colour", "lights", "exposure"}
+
+
+def test_val_light_test_draws_the_val_session_as_the_test_session_and_leaves_the_others_alone():
+    """val_light=test: the val session gets the test session's kind of light (tinted bulbs away from every training
+    light, one of them off, the evening of test_light_scale); the training and test sessions are drawn as before."""
+    from sldstar.scene.synthetic.generate import plan_sessions, session_lightings
+
+    cfg, world, _, _ = _world(num_train_sessions=2, num_val_sessions=1, num_test_sessions=1, test_light_scale=0.5)
+    test_lit = replace(cfg, val_light="test")
+    sessions = plan_sessions(cfg)
+    before, after = session_lightings(world, cfg, sessions), session_lightings(world, test_lit, sessions)
+    assert [lt.split for lt in after] == ["train", "train", "val", "test"]
+    for old, new in zip(before, after, strict=True):
+        if old.split != "val":
+            assert new.to_dict() == old.to_dict()
+    train, val_before, val = after[:2], before[2], after[2]
+    assert all(light.on for light in val_before.lights) and sum(not light.on for light in val.lights) == 1
+    for tr in train:
+        dist = np.linalg.norm(val.positions()[:, None] - tr.positions()[None], axis=-1)
+        assert dist.min() >= cfg.min_test_light_offset - 1e-9
+    undimmed = session_lightings(world, replace(test_lit, test_light_scale=1.0), sessions)[2]  # no evening
+    np.testing.assert_allclose([lt.intensity for lt in val.lights], [0.5 * lt.intensity for lt in undimmed.lights])
+    assert "val_light" in test_lit.identity() and "val_light" not in cfg.identity()
+    with pytest.raises(SyntheticConfigError, match="val_light"):
+        SyntheticSceneConfig(val_light="dark")
+
+
+def test_val_light_test_rewrites_the_val_images_only(tmp_path):
+    """The small stable scene with val_light=test: its train and test images and every depth map are those of the
+    default (STABLE_*), its two val images (sessions 3, names 6 and 7) are not."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*ORACLE SfM.*")
+        generate_scene(SyntheticSceneConfig(**STABLE, val_light="test"), tmp_path, "s", progress=False)
+    counts, images, depths = _fingerprint(tmp_path)
+    assert counts == STABLE_FILES
+    others = [0, 1, 2, 3, 4, 5, 8, 9]
+    np.testing.assert_allclose(np.array(images)[others], np.array(STABLE_IMAGE_MEANS)[others], atol=0.1)
+    assert np.abs(np.array(images)[[6, 7]] - np.array(STABLE_IMAGE_MEANS)[[6, 7]]).max() > 5.0
+    np.testing.assert_allclose(depths, STABLE_DEPTH_MEANS, rtol=1e-3)
 
 
 # ----------------------------------------------------------------------------------------------

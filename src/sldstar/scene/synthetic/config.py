@@ -19,6 +19,11 @@ DIFFICULTY_FIELDS = ("windows_per_room", "sun_intensity", "sky_intensity", "lamp
                      "test_light_scale", "auto_exposure", "sensor_photons", "read_noise_electrons", "motion_blur_px",
                      "defocus_px", "plain_wall_fraction", "poster_density", "repeated_furniture",
                      "moved_objects_per_session")
+#: How the validation sessions are lit (``val_light``): like the training sessions (the default), or drawn the way
+#: the test session is, so that settings chosen on val face test-like light.
+VAL_LIGHTS = ("training", "test")
+#: Fields added after scenes were generated, left out of :meth:`SyntheticSceneConfig.identity` at their defaults.
+OPTIONAL_FIELDS = (*DIFFICULTY_FIELDS, "val_light")
 
 
 class SyntheticConfigError(ValueError):
@@ -95,6 +100,7 @@ class SyntheticSceneConfig:
     sky_intensity: float = 1.5  # each window's diffuse sky light, in the same units (one point light per m^2)
     lamps_off_probability: float = 0.0  # chance that a training / validation session has every ceiling lamp off
     test_light_scale: float = 1.0  # < 1: the test session is an evening one: no daylight, lamps and ambient dimmed
+    val_light: str = "training"  # "test": each val session lit as a test session is drawn (tinted, one lamp off, ...)
     # camera
     auto_exposure: bool = False  # meter every image (clipped gain 1/4..4) instead of one exposure per session
     sensor_photons: float = 0.0  # > 0: Poisson-Gaussian noise; electrons at linear value 1 under typical light
@@ -166,6 +172,7 @@ class SyntheticSceneConfig:
         need(self.sun_intensity >= 0 and self.sky_intensity >= 0, "sun_intensity", ">= 0 (and sky_intensity too)")
         need(0.0 <= self.lamps_off_probability <= 1.0, "lamps_off_probability", "a probability in [0, 1]")
         need(0.0 < self.test_light_scale <= 1.0, "test_light_scale", "in (0, 1]")
+        need(self.val_light in VAL_LIGHTS, "val_light", f"one of {VAL_LIGHTS}")
         need(self.sensor_photons >= 0 and self.read_noise_electrons >= 0, "sensor_photons",
              ">= 0 (and read_noise_electrons too)")
         need(self.motion_blur_px >= 0 and self.defocus_px >= 0, "motion_blur_px", ">= 0 (and defocus_px too)")
@@ -188,9 +195,9 @@ class SyntheticSceneConfig:
         return asdict(self)
 
     def identity(self) -> dict:
-        """The fields that make the scene: :meth:`to_dict` without the difficulty fields left at their defaults
+        """The fields that make the scene: :meth:`to_dict` without the optional fields left at their defaults
         (hashed for the cache, so a scene generated before those options existed keeps its hash)."""
-        defaults = {f.name: f.default for f in fields(self) if f.name in DIFFICULTY_FIELDS}
+        defaults = {f.name: f.default for f in fields(self) if f.name in OPTIONAL_FIELDS}
         return {k: v for k, v in self.to_dict().items() if k not in defaults or v != defaults[k]}
 
     @classmethod
@@ -202,3 +209,7 @@ class SyntheticSceneConfig:
             raise SyntheticConfigError(f"unknown SyntheticSceneConfig field(s) {unknown}; known: {sorted(known)}")
         values = {k: list(v) if isinstance(v, tuple | list) else v for k, v in data.items()}
         return cls(**values)
+
+    def lit_like_test(self, split: str) -> bool:
+        """Whether a session of ``split`` gets the test session's kind of lighting."""
+        return split == "test" or (split == "val" and self.val_light == "test")

@@ -159,9 +159,10 @@ def plan_sessions(cfg: SyntheticSceneConfig) -> list[Session]:
 
 
 def session_lightings(world: World, cfg: SyntheticSceneConfig, sessions: list[Session]) -> list[SessionLighting]:
-    """Lighting of every session; training sessions first, since test lighting is drawn away from theirs."""
+    """Lighting of every session; training sessions first, since test lighting is drawn away from theirs (each
+    session has random streams of its own, so the order changes nothing else)."""
     out: dict[int, SessionLighting] = {}
-    for s in sorted(sessions, key=lambda s: s.split == "test"):
+    for s in sorted(sessions, key=lambda s: s.split != "train"):
         training = [out[t.session_id] for t in sessions if t.split == "train" and t.session_id in out]
         out[s.session_id] = sample_session_lighting(world, cfg, _rng(cfg, _STREAM_LIGHTING, s.session_id),
                                                     s.session_id, s.split, training,

@@ -119,7 +119,7 @@ def _apply_difficulties(lighting: SessionLighting, world: World, cfg: SyntheticS
     test session, with ``test_light_scale`` < 1, is an evening session: no daylight, lamps and ambient dimmed.
     ``rng`` is a stream of its own, so these choices never change the rest of the lighting.
     """
-    is_test = lighting.split == "test"
+    is_test = cfg.lit_like_test(lighting.split)
     evening = is_test and cfg.test_light_scale < 1.0
     if world.windows and not evening:
         az, el = rng.uniform(0.0, 2 * np.pi), np.radians(rng.uniform(*SUN_ELEVATION_DEG))
@@ -148,9 +148,10 @@ def sample_session_lighting(world: World, cfg: SyntheticSceneConfig, rng: np.ran
                             split: str, training: list[SessionLighting],
                             difficulty_rng: np.random.Generator | None = None) -> SessionLighting:
     """Random lighting of one session. ``training`` (the training sessions' lighting) is used for a test
-    session only: its lights keep away from every training light, are tinted, and one of them is off.
-    ``difficulty_rng`` draws the light difficulties of the config (see :func:`_apply_difficulties`)."""
-    is_test = split == "test"
+    session only (and a val session with ``val_light=test``): its lights keep away from every training light, are
+    tinted, and one of them is off. ``difficulty_rng`` draws the light difficulties of the config (see
+    :func:`_apply_difficulties`)."""
+    is_test = cfg.lit_like_test(split)
     lights: list[PointLight] = []
     avoid = np.concatenate([s.positions() for s in training]) if (is_test and training) else np.zeros((0, 3))
     min_dist = cfg.min_test_light_offset if is_test else 0.8
