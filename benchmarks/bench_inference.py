@@ -42,8 +42,7 @@ from sldstar.localization.runtime import check_runtime
 from sldstar.localization.settings import overrides_from_dotlist, resolve_settings
 from sldstar.localization.solver import SolverConfig, solve_pose
 from sldstar.models.lightning_module import LandmarkDetectorModule
-from sldstar.pipelines.localize import DETECTION_KEYS, evaluate_ensemble, predict
-from sldstar.scene.indoor6 import Indoor6Scene
+from sldstar.pipelines.localize import DETECTION_KEYS, ensemble_scene, evaluate_ensemble, predict
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_RUNTIMES = ("torch:float32,torch:bfloat16,onnxruntime:float32,onnxruntime:int8,openvino:float32,"
@@ -69,12 +68,11 @@ def read_poses(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def test_images(ensemble_dir: Path, count: int) -> list[torch.Tensor]:
     """The first ``count`` test images at the network input size, (1, 3, H, W) float in [0, 1], as localize reads."""
-    manifest = json.loads((ensemble_dir / "ensemble.json").read_text())
-    scene = Indoor6Scene(manifest["scene"]["root"], manifest["scene"]["name"])
+    scene, downsample = ensemble_scene(ensemble_dir)
     images = []
     for j in scene.split_indices("test")[:count]:
         frame = scene.frames[j]
-        _, size = training_intrinsics(frame, int(manifest["scene"]["image_downsample"]))
+        _, size = training_intrinsics(frame, downsample)
         img = load_resized_image(scene.image_path(frame.name), (frame.width, frame.height), size)
         images.append(torch.from_numpy(img).permute(2, 0, 1)[None].float().div(255.0))
     return images
@@ -89,10 +87,8 @@ def trained_ensemble_table(a, argv) -> None:
         runtimes.insert(0, ("torch", "float32"))  # the baseline of every ratio
     settings = resolve_settings(ensemble_dir, overrides_from_dotlist(a.override))
     detection = {k: settings.solver_group()[k] for k in DETECTION_KEYS}
-    manifest = json.loads((ensemble_dir / "ensemble.json").read_text())
-    scene = Indoor6Scene(manifest["scene"]["root"], manifest["scene"]["name"])
+    scene, downsample = ensemble_scene(ensemble_dir)
     frames = scene.split_indices("test")
-    downsample = int(manifest["scene"]["image_downsample"])
     work = Path(tempfile.mkdtemp(prefix="bench_inference-"))
     results = {}
     for runtime, precision in runtimes:  # accuracy on the whole test split (and the exports, made once, untimed)

@@ -4,7 +4,8 @@
     python benchmarks/bench_pose_limit.py --ensemble <ensemble or run> --override solver.ransac_threshold_px=8
 
 On one split, with the settings the ensemble records (sldstar.localization.settings; --override changes one), the
-detections (cached by sldstar.pipelines.localize.predict) are solved four ways with the same solver:
+detections (cached by sldstar.pipelines.localize.predict) are solved four ways with the same solver, on the landmark
+points the localizer uses (the record's ``landmarks``: SfM or re-triangulated):
 
 - ``solver``: every detection, as the evaluation does;
 - ``oracle inliers``: only the detections within the RANSAC threshold of their landmark's true projection (no
@@ -22,7 +23,6 @@ them) help. Prints a markdown table with the command.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -34,8 +34,7 @@ from sldstar.localization.detections import detection_weights
 from sldstar.localization.ensemble import Ensemble, find_ensemble_dir
 from sldstar.localization.settings import DETECTION_KEYS, overrides_from_dotlist, resolve_settings
 from sldstar.localization.solver import solve_pose
-from sldstar.pipelines.localize import predict
-from sldstar.scene.indoor6 import Indoor6Scene
+from sldstar.pipelines.localize import ensemble_scene, landmark_positions, predict
 
 
 def main(argv=None):
@@ -49,13 +48,12 @@ def main(argv=None):
     settings = resolve_settings(ensemble_dir, overrides_from_dotlist(a.override))
     cfg = settings.solver
     detection = {k: settings.solver_group()[k] for k in DETECTION_KEYS}
-    manifest = json.loads((ensemble_dir / "ensemble.json").read_text())
-    scene = Indoor6Scene(manifest["scene"]["root"], manifest["scene"]["name"])
+    scene, downsample = ensemble_scene(ensemble_dir)
     frames = scene.split_indices(a.split)
     ensemble = Ensemble.from_dir(ensemble_dir, "cpu")
-    pred = predict(ensemble, ensemble_dir, scene, frames, detection, "sequential",
-                   int(manifest["scene"]["image_downsample"]), progress=False)
-    xyz = ensemble.landmarks_xyz
+    pred = predict(ensemble, ensemble_dir, scene, frames, detection, "sequential", downsample, progress=False)
+    # the points the localizer uses (settings.landmarks: SfM or re-triangulated), for the solver and the projections
+    xyz = landmark_positions(ensemble, ensemble_dir, scene, settings, downsample, progress=False)
     R_true, t_true = scene.poses()
     threshold = cfg.ransac_threshold_px  # pixels of the network input, as the detections
 
