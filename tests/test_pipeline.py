@@ -1,6 +1,7 @@
 """End to end on the tiny synthetic scene: prepare -> train (fast_dev_run) -> evaluate -> reload -> re-solve."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -219,6 +220,36 @@ def test_time_guard_is_recorded_and_a_larger_guard_resumes(tiny_prepared, tiny_o
 
     last = torch.load(member / "last.ckpt", map_location="cpu", weights_only=False)
     assert (last["epoch"], last["global_step"]) == (5, 12)
+
+
+def test_ema_decay_keeps_the_moving_average_and_null_leaves_the_key_as_before(tiny_prepared, tiny_overrides,
+                                                                             tmp_path, monkeypatch):
+    """optim.ema_decay: best.ckpt holds the moving average of the weights (the trained ones beside it), which the
+    ensemble loads; it is in the ensemble key, while null (the default) leaves the key of the maps trained before."""
+    import torch
+    from omegaconf import OmegaConf
+
+    from sldstar.localization.ensemble import Ensemble
+    from sldstar.pipelines.members import ensemble_key
+    from sldstar.pipelines.train import run
+
+    monkeypatch.chdir(tmp_path)
+    plain = tiny_training(tiny_overrides, tmp_path / "models", "ensemble=20x1")
+    before = OmegaConf.to_container(plain, resolve=True)
+    del before["optim"]["ema_decay"]  # a config written before the key existed
+    assert ensemble_key(OmegaConf.create(before), tiny_prepared) == ensemble_key(plain, tiny_prepared)
+    averaged = tiny_training(tiny_overrides, tmp_path / "models", "ensemble=20x1", "optim.ema_decay=0.5")
+    assert ensemble_key(averaged, tiny_prepared)["optim"]["ema_decay"] == 0.5
+    run(averaged)
+    member = Path((tmp_path / "ensemble_dir.txt").read_text().strip()) / "member_0"
+    ckpt = torch.load(member / "best.ckpt", map_location="cpu", weights_only=False)
+    average, trained = ckpt["state_dict"], ckpt["current_model_state"]
+    assert average.keys() == trained.keys()
+    moved = [k for k, v in average.items() if v.is_floating_point() and not torch.equal(v, trained[k])]
+    assert any("backbone" in k for k in moved) and any("head" in k for k in moved), moved[:5]
+    loaded = Ensemble.from_dir(member.parent, "cpu").members[0].state_dict()
+    for name in moved[:20]:
+        torch.testing.assert_close(loaded[name], average[name], msg=name)
 
 
 def _weights(checkpoint):

@@ -9,3 +9,6 @@ lr_gamma: 0.5
 min_lr: 5.0e-5
 loss_reduction: sum
 grad_spike_threshold: 1.0e4
+# decay of an exponential moving average of the weights, updated every step, which validation, best.ckpt and
+# the ensemble use (Lightning's EMAWeightAveraging); null: the weights as trained (the official code)
+ema_decay: null

@@ -41,7 +41,8 @@ class LandmarkDetectorModule(L.LightningModule):
         image_size: (width, height) of the network input in pixels (e.g. 640 x 352).
         optim: loss ('mse' | 'focal' | 'quality_focal'), lr, betas, eps, weight_decay, lr_step_epochs, lr_gamma, min_lr,
             loss_reduction ('sum' | 'mean', for mse),
-            grad_spike_threshold (skip a step whose largest |gradient| exceeds it, after the first epoch).
+            grad_spike_threshold (skip a step whose largest |gradient| exceeds it, after the first epoch),
+            ema_decay (the training job's moving average of the weights, sldstar.pipelines.train; None: off).
         detection: threshold (on the raw peak v), window (cells), method ('window' | 'global_centroid').
         scene: free-form description of the scene it was trained on (name, landmark file), for provenance.
     """
@@ -203,7 +204,7 @@ QUALITY_FOCAL_BETA = 2.0  # the modulating exponent of Generalized Focal Loss (i
 FOCAL_EPS = 1e-4  # probabilities are clamped to [eps, 1 - eps] before the logs (as CenterNet)
 DEFAULT_OPTIM = {"loss": "mse", "lr": 1e-3, "betas": [0.9, 0.999], "eps": 1e-4, "weight_decay": 0.01,
                  "lr_step_epochs": 40, "lr_gamma": 0.5, "min_lr": 5e-5, "loss_reduction": "sum",
-                 "grad_spike_threshold": 1e4}
+                 "grad_spike_threshold": 1e4, "ema_decay": None}
 DEFAULT_DETECTION = dataclasses.asdict(DetectionConfig())
 
 __all__ = ["LandmarkDetectorModule"]

@@ -78,6 +78,7 @@ FitMember = Callable[[Path, str], Path]
 # data keys added after maps were trained, with the value that leaves the training as it was: left out of the key
 # at that value, so that the maps trained before they existed stay valid
 DATA_KEYS_OFF = {"exposure_stops": 0.0, "noise_std": 0.0}
+OPTIM_KEYS_OFF = {"ema_decay": None}  # the same for the optim keys
 # the trainer keys that change the kept network (how long it trains, in what precision); not the guard max_time
 TRAINER_KEYS = ("max_epochs", "max_steps", "limit_train_batches", "precision")
 # trainer keys that also change it (fewer batches, other updates, other validation epochs choosing best.ckpt), left
@@ -91,8 +92,13 @@ TRAINER_KEYS_OFF = {"fast_dev_run": False, "accumulate_grad_batches": 1, "gradie
 def data_key(data: DictConfig) -> dict:
     """The data settings that change the trained weights."""
     # neither the number of workers nor the memory layout changes the weights
-    return {k: v for k, v in _plain(data).items()
-            if k not in ("num_workers", "channels_last") and not (k in DATA_KEYS_OFF and v == DATA_KEYS_OFF[k])}
+    return {k: v for k, v in _without_off(_plain(data), DATA_KEYS_OFF).items()
+            if k not in ("num_workers", "channels_last")}
+
+
+def _without_off(settings: dict, off: dict) -> dict:
+    """``settings`` less the keys that hold their ``off`` value (keys added after maps were trained)."""
+    return {k: v for k, v in settings.items() if not (k in off and v == off[k])}
 
 
 def ensemble_key(cfg: DictConfig, prepared: PreparedScene) -> dict:
@@ -114,7 +120,7 @@ def ensemble_key(cfg: DictConfig, prepared: PreparedScene) -> dict:
             "backbone": _plain(cfg.backbone), "model": _plain(cfg.model), "partition": _plain(cfg.partition),
             "ensemble": [cfg.ensemble.landmarks_per_member, cfg.ensemble.num_members],
             "data": data_key(cfg.data),
-            "optim": _plain(cfg.optim), "trainer": trainer, "seed": cfg.seed,
+            "optim": _without_off(_plain(cfg.optim), OPTIM_KEYS_OFF), "trainer": trainer, "seed": cfg.seed,
             # validation picks best.ckpt with these detection settings, so they change the kept network
             "validation_detection": {k: cfg.solver[k] for k in VALIDATION_DETECTION_KEYS}}
 

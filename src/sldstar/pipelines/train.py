@@ -14,7 +14,7 @@ from pathlib import Path
 import lightning as L
 import numpy as np
 import torch
-from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, Timer
+from lightning.pytorch.callbacks import EMAWeightAveraging, LearningRateMonitor, ModelCheckpoint, Timer
 from omegaconf import DictConfig
 
 from sldstar.data.datamodule import LandmarkDataModule
@@ -109,6 +109,8 @@ def fit_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarray,
     timer = Timer(duration=max_time, interval="epoch") if max_time else None
     if timer is not None:
         callbacks.append(timer)
+    if cfg.optim.get("ema_decay") is not None:  # validation, best.ckpt and last.ckpt's state_dict hold the average
+        callbacks.append(EMAWeightAveraging(decay=float(cfg.optim.ema_decay)))
     trainer_args["precision"] = resolve_precision(trainer_args.get("precision", "32-true"),
                                                   trainer_args.get("accelerator", "auto"))
     log.info("member %d: precision %s", member, trainer_args["precision"])

@@ -366,7 +366,8 @@ def _optim(c: _Checker, optim, model) -> None:
         "loss": choice(LOSSES), "lr": number(0, lo_open=True), "betas": list_of(number(0, 1, hi_open=True), 2),
         "eps": number(0, lo_open=True), "weight_decay": number(0), "lr_step_epochs": integer(1),
         "lr_gamma": number(0, 1, lo_open=True), "min_lr": number(0), "loss_reduction": choice(LOSS_REDUCTIONS),
-        "grad_spike_threshold": optional(number(0, lo_open=True))}, accepted=set(DEFAULT_OPTIM))
+        "grad_spike_threshold": optional(number(0, lo_open=True)),
+        "ema_decay": optional(number(0, 1, lo_open=True, hi_open=True))}, accepted=set(DEFAULT_OPTIM))
     activation = (model or {}).get("output_activation", "none") if isinstance(model, dict) else None
     loss = optim.get("loss")
     if loss in SIGMOID_LOSSES and activation not in (None, "sigmoid"):
