@@ -389,6 +389,7 @@ CONFIG_FAULTS = {
     "data.patch_size=60": "data.patch_size=60: expected a multiple of the heatmap stride 8",
     "data.batch_size=0": "data.batch_size=0",
     "optim.lr=-1": "optim.lr=-1",
+    "optim.ema_decay=1.5": "optim.ema_decay=1.5",
     "optim.loss=focal": "model.output_activation='none'",  # with loss=mse's output: the combination
     "model.dilations=[0]": "model.dilations=[0]",
     "backbone.name=efficientnet_lite9": "backbone.name='efficientnet_lite9'",
