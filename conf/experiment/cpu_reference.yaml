@@ -19,8 +19,10 @@ trainer:
   # guard trains it on.
   max_time: "00:04:00:00"
 # Chosen on the val sessions of two scenes (seeds 1 and 2) over cached detections of the recipe before
-# (docs/cpu_training.md): with its 16 epochs' sharper detections a 12 px threshold and weights v^3 localize
-# 2.5-7.5 points more val images within 2 cm / 2 deg than the quickstart's 8 px and v^2; kept for the two heads.
+# (docs/cpu_training.md): with its 16 epochs' sharper detections a 12 px threshold localizes 2.5-7.5 points more val
+# images within 2 cm / 2 deg than the quickstart's 8 px; kept for the two heads. The weights are the paper's v^2 (the
+# solver group's): on the val sessions of six seeds with the inlier schedule and the re-triangulated points, v^2
+# localizes 95.0 / 72.9 % within 5 cm / 5 deg and 2 cm / 2 deg, as many as v^2.5 and one image more than the v^3
+# this recipe used before (docs/results.md, Table 3).
 solver:
   ransac_threshold_px: 12
-  weight_exponent: 3.0
