@@ -119,8 +119,8 @@ def _apply_difficulties(lighting: SessionLighting, world: World, cfg: SyntheticS
     test session, with ``test_light_scale`` < 1, is an evening session: no daylight, lamps and ambient dimmed.
     ``rng`` is a stream of its own, so these choices never change the rest of the lighting.
     """
-    is_test = cfg.lit_like_test(lighting.split)
-    evening = is_test and cfg.test_light_scale < 1.0
+    test_lit = cfg.lit_like_test(lighting.split)
+    evening = test_lit and cfg.test_light_scale < 1.0
     if world.windows and not evening:
         az, el = rng.uniform(0.0, 2 * np.pi), np.radians(rng.uniform(*SUN_ELEVATION_DEG))
         lighting.sun_direction = [float(np.cos(el) * np.cos(az)), float(np.cos(el) * np.sin(az)), float(np.sin(el))]
@@ -135,7 +135,7 @@ def _apply_difficulties(lighting: SessionLighting, world: World, cfg: SyntheticS
             lighting.sky_lights.append(PointLight([float(x) for x in p], [float(c) for c in sky],
                                                   float(level * w.area)))
         lighting.window_radiance = [float(c) for c in sky * level * 4.0]  # panes are far brighter than walls
-    if not is_test and cfg.lamps_off_probability > 0 and rng.random() < cfg.lamps_off_probability:
+    if not test_lit and cfg.lamps_off_probability > 0 and rng.random() < cfg.lamps_off_probability:
         for light in lighting.lights:
             light.on = False
     if evening:
@@ -151,25 +151,25 @@ def sample_session_lighting(world: World, cfg: SyntheticSceneConfig, rng: np.ran
     session only (and a val session with ``val_light=test``): its lights keep away from every training light, are
     tinted, and one of them is off. ``difficulty_rng`` draws the light difficulties of the config (see
     :func:`_apply_difficulties`)."""
-    is_test = cfg.lit_like_test(split)
+    test_lit = cfg.lit_like_test(split)
     lights: list[PointLight] = []
-    avoid = np.concatenate([s.positions() for s in training]) if (is_test and training) else np.zeros((0, 3))
-    min_dist = cfg.min_test_light_offset if is_test else 0.8
+    avoid = np.concatenate([s.positions() for s in training]) if (test_lit and training) else np.zeros((0, 3))
+    min_dist = cfg.min_test_light_offset if test_lit else 0.8
     for room in world.rooms:
         n = int(rng.integers(cfg.lights_per_room[0], cfg.lights_per_room[1] + 1))
         for _ in range(n):
             placed = np.array([light.position for light in lights]).reshape(-1, 3)
             p = _sample_position(room, cfg, rng, np.concatenate([avoid, placed]), min_dist)
-            if is_test:  # tinted bulbs: saturated hues, off the black-body curve of the training sessions
+            if test_lit:  # tinted bulbs: saturated hues, off the black-body curve of the training sessions
                 colour = hsv(rng.random(), rng.uniform(0.35, 0.6), 1.0) / 255.0
                 colour = colour**2.2 / np.max(colour**2.2)
             else:
                 colour = colour_temperature_rgb(rng.uniform(2700.0, 6500.0))
             lights.append(PointLight([float(x) for x in p], [float(c) for c in colour],
                                      float(rng.uniform(0.6, 1.4))))
-    if is_test and len(lights) > 1:
+    if test_lit and len(lights) > 1:
         lights[int(rng.integers(0, len(lights)))].on = False
-    ambient_colour = (colour_temperature_rgb(rng.uniform(6500.0, 9000.0)) if is_test
+    ambient_colour = (colour_temperature_rgb(rng.uniform(6500.0, 9000.0)) if test_lit
                       else colour_temperature_rgb(rng.uniform(4000.0, 7000.0)))
     mean_intensity = float(np.mean([light.intensity for light in lights]))
     ambient = float(rng.uniform(*cfg.ambient_range)) * mean_intensity
