@@ -151,6 +151,17 @@ def test_a_sweep_job_folder_name_fits_a_file_system_and_stays_unique():
     assert job.hydra.sweep.subdir == job_dir_name(7, long) != f"7_{long}"
 
 
+def test_colour_augmentation_group_keys_only_the_cast():
+    from sldstar.pipelines.members import data_key
+
+    official = _compose(["experiment=cpu_reference"])
+    colour = _compose(["experiment=cpu_reference", "augmentation=colour"])
+    assert official.data.colour_stops == 0 and colour.data.colour_stops > 0 and colour.data.photometric
+    assert "colour_stops" not in data_key(official.data)
+    assert {k: v for k, v in data_key(colour.data).items() if k != "colour_stops"} == data_key(official.data)
+    assert data_key(colour.data)["colour_stops"] == colour.data.colour_stops
+
+
 def test_sensor_augmentation_group_sets_the_jitter_and_keys_only_what_it_changes():
     from sldstar.pipelines.members import data_key
 

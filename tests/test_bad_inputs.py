@@ -390,6 +390,7 @@ CONFIG_FAULTS = {
     "data.batch_size=0": "data.batch_size=0",
     "optim.lr=-1": "optim.lr=-1",
     "optim.ema_decay=1.5": "optim.ema_decay=1.5",
+    "data.colour_stops=-0.5": "data.colour_stops=-0.5",
     "optim.loss=focal": "model.output_activation='none'",  # with loss=mse's output: the combination
     "model.dilations=[0]": "model.dilations=[0]",
     "backbone.name=efficientnet_lite9": "backbone.name='efficientnet_lite9'",

@@ -326,6 +326,29 @@ def test_sensor_jitter_keeps_the_official_draws_and_batches_when_off(scene_data)
     assert jittered["image"].min() >= 0 and jittered["image"].max() <= 1
 
 
+def _assert_linear_gain(plain, jittered, gain):
+    """jittered's linear light is plain's times ``gain`` (P, 3) per patch and channel, away from clipping."""
+    expected = gain[:, :, None, None].expand_as(plain)
+    kept = (plain.pow(2.2) * expected < 0.99) & (plain > 0.1)
+    ratio = jittered.pow(2.2)[kept] / plain.pow(2.2)[kept]
+    torch.testing.assert_close(ratio, expected[kept], atol=1e-3, rtol=1e-3)
+
+
+def test_colour_cast_keeps_the_other_draws(scene_data):
+    scene, xyz, vis, cache = scene_data
+    sensor = _sampler(scene, xyz, vis, cache, exposure_stops=1.0, noise_std=0.1)
+    cast = _sampler(scene, xyz, vis, cache, exposure_stops=1.0, noise_std=0.1, colour_stops=0.5)
+    assert cast.sensor_jitter and _sampler(scene, xyz, vis, cache, colour_stops=0.5).sensor_jitter
+    for key in [(0, 0), (1, 3)]:
+        a, b = item_parameters(sensor, 3, key), item_parameters(cast, 3, key)
+        for field in ("landmarks", "frames", "quaternions", "photometric_offset", "noise_std", "noise_seed"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
+        ratio = b.gain / a.gain  # the cast on top of the same exposure
+        assert np.all((ratio >= 2**-0.5) & (ratio <= 2**0.5)) and np.ptp(ratio, axis=1).min() > 0
+    with pytest.raises(ValueError, match="colour_stops must be >= 0"):
+        _sampler(scene, xyz, vis, cache, colour_stops=-1.0)
+
+
 def test_sensor_jitter_gain_and_noise_act_as_documented(scene_data):
     scene, xyz, vis, cache = scene_data
     keys = [(0, 1), (0, 2), (0, 3)]
@@ -335,11 +358,15 @@ def test_sensor_jitter_gain_and_noise_act_as_documented(scene_data):
     exposed_sampler = _sampler(scene, xyz, vis, cache, photometric=False, exposure_stops=1.0)
     dataset = exposed_sampler.dataset(cache, seed=4)
     gain = torch.from_numpy(np.concatenate([dataset[k]["gain"] for k in keys]))
+    assert torch.equal(gain, gain[:, :1].expand_as(gain))  # one gain for the three channels
     exposed = _fast(exposed_sampler, dataset, keys)["image"]
-    unclipped = plain.pow(2.2) * gain[:, None, None, None] < 0.99
-    ratio = exposed.pow(2.2)[unclipped] / plain.pow(2.2).clamp_min(1e-6)[unclipped]
-    expected = gain[:, None, None, None].expand_as(plain)[unclipped]
-    torch.testing.assert_close(ratio[plain[unclipped] > 0.1], expected[plain[unclipped] > 0.1], atol=1e-3, rtol=1e-3)
+    _assert_linear_gain(plain, exposed, gain)
+    # colour cast only: each channel's linear light scaled by its own gain
+    cast_sampler = _sampler(scene, xyz, vis, cache, photometric=False, colour_stops=0.5)
+    dataset = cast_sampler.dataset(cache, seed=4)
+    gain = torch.from_numpy(np.concatenate([dataset[k]["gain"] for k in keys]))
+    assert np.ptp(gain.numpy(), axis=1).min() > 0 and gain.min() >= 2**-0.5 and gain.max() <= 2**0.5
+    _assert_linear_gain(plain, _fast(cast_sampler, dataset, keys)["image"], gain)
     # noise only: per patch, the pixel differences have the patch's standard deviation (before the clamp)
     noisy_sampler = _sampler(scene, xyz, vis, cache, photometric=False, noise_std=0.2)
     dataset = noisy_sampler.dataset(cache, seed=4)

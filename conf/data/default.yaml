@@ -10,6 +10,7 @@ max_outside: 0.25
 photometric: true
 exposure_stops: 0.0    # sensor jitter (not official), set by the augmentation group: conf/augmentation/
 noise_std: 0.0
+colour_stops: 0.0      # colour-cast jitter (not official), set by the augmentation group
 sigma: null          # heatmap Gaussian sigma in heatmap cells; null = 20 / output_stride (official)
 num_workers: 2
 channels_last: true # channels-last input and network while training: ~1.25x faster steps on the CPU, faster convs on GPUs

@@ -81,7 +81,8 @@ class LandmarkDataModule(L.LightningDataModule):
         batch_size: training items per batch (each ``positives + randoms`` patches).
         num_workers, pin_memory: DataLoader settings.
         patch_size, positives, randoms, output_stride, sigma, augment, rotation_range, focal_range,
-        max_outside, photometric, exposure_stops, noise_std: see :class:`sldstar.data.patches.PatchSampler`.
+        max_outside, photometric, exposure_stops, noise_std, colour_stops: see
+        :class:`sldstar.data.patches.PatchSampler`.
         channels_last: return training images in channels-last memory format.
         cache_dir: parent folder of the image cache (default ``~/.cache/sldstar/images``).
         seed: seeds the epoch shuffles and every item's random draws.
@@ -94,7 +95,7 @@ class LandmarkDataModule(L.LightningDataModule):
                  positives: int = 4, randoms: int = 4, output_stride: int = 8, sigma: float | None = None,
                  augment: bool = True, rotation_range: float = 0.1, focal_range=(0.9, 1.1),
                  max_outside: float = 0.25, photometric: bool = True, exposure_stops: float = 0.0,
-                 noise_std: float = 0.0, channels_last: bool = False,
+                 noise_std: float = 0.0, colour_stops: float = 0.0, channels_last: bool = False,
                  cache_dir: str | Path | None = None, seed: int = 0, val_max_images: int | None = None,
                  eval_batch_size: int = 1, pin_memory: bool = True):
         super().__init__()
@@ -107,7 +108,8 @@ class LandmarkDataModule(L.LightningDataModule):
                                  output_stride=output_stride, sigma=sigma, augment=augment,
                                  rotation_range=rotation_range, focal_range=tuple(focal_range),
                                  max_outside=max_outside, photometric=photometric,
-                                 exposure_stops=exposure_stops, noise_std=noise_std)
+                                 exposure_stops=exposure_stops, noise_std=noise_std,
+                                 colour_stops=colour_stops)
         if self.batch_size <= 0 or self.eval_batch_size <= 0:
             raise LandmarkDataError(f"batch sizes must be positive, got {batch_size} and {eval_batch_size}")
         self.landmark_ids, self.landmarks_xyz, self.visibility = self._member_landmarks(

@@ -68,9 +68,9 @@ class PatchParameters:
     rotations, ``focal_scales`` (Q,), ``shift`` (Q, 2) and ``fallback_shift`` (Q, 2) uniforms u in [0, 1)
     (the landmark lands u * patch_size from the patch's left/top edge, x then y), ``random_corner`` (R, 2)
     uniforms of the random crops' left/top, ``photometric_offset`` (P, 3) colour offsets in [0, 1] units,
-    ``gain`` (P,) exposure factors on linear light, ``noise_std`` (P,) sensor-noise standard deviations in [0, 1]
-    units (1 and 0 unless ``exposure_stops`` / ``noise_std`` are set) and ``noise_seed`` the item's seed of the
-    per-pixel noise.
+    ``gain`` (P, 3) factors on each channel's linear light (exposure times colour cast), ``noise_std`` (P,)
+    sensor-noise standard deviations in [0, 1] units (1 and 0 unless ``exposure_stops`` / ``colour_stops`` /
+    ``noise_std`` are set) and ``noise_seed`` the item's seed of the per-pixel noise.
     """
 
     item: int
@@ -151,13 +151,16 @@ class PatchSampler:
             a camera's exposure error of up to s stops either way (not official; 0: off).
         noise_std: n > 0 adds per-pixel, per-channel Gaussian noise of standard deviation n U (in [0, 1] image
             units) to each patch, the sensor noise of dim, auto-exposed sessions (not official; 0: off).
+        colour_stops: c > 0 multiplies each patch's linear light, channel by channel, by 2^(c (2U - 1)) (one U
+            per channel), the colour cast of light of another colour (tinted bulbs, daylight against lamps; not
+            official; 0: off).
     """
 
     def __init__(self, landmarks_xyz, visibility, train_frames, K, R, t, image_size, patch_size: int = 96,
                  positives: int = 4, randoms: int = 4, output_stride: int = 8, sigma: float | None = None,
                  augment: bool = True, rotation_range: float = 0.1, focal_range=(0.9, 1.1),
                  max_outside: float = 0.25, photometric: bool = True, exposure_stops: float = 0.0,
-                 noise_std: float = 0.0):
+                 noise_std: float = 0.0, colour_stops: float = 0.0):
         self.landmarks_xyz = np.asarray(landmarks_xyz, dtype=np.float64)
         self.visibility = np.asarray(visibility).astype(bool)
         self.train_frames = np.asarray(train_frames, dtype=np.int64).reshape(-1)
@@ -173,6 +176,7 @@ class PatchSampler:
         self.focal_range = (float(focal_range[0]), float(focal_range[1]))
         self.max_outside = float(max_outside)
         self.exposure_stops, self.noise_std = float(exposure_stops), float(noise_std)
+        self.colour_stops = float(colour_stops)
         self._validate()
         # Visible train images of each landmark as CSR lists, for O(1) positive-image draws.
         rows, cols = np.nonzero(self.visibility[:, self.train_frames])
@@ -207,8 +211,9 @@ class PatchSampler:
             raise ValueError(f"focal_range must satisfy 0 < lo <= hi, got {self.focal_range}")
         if not 0 <= self.max_outside <= 1:
             raise ValueError(f"max_outside must be a fraction in [0, 1], got {self.max_outside}")
-        if not (self.exposure_stops >= 0 and self.noise_std >= 0):
-            raise ValueError(f"exposure_stops and noise_std must be >= 0, got {self.exposure_stops}, {self.noise_std}")
+        if not (self.exposure_stops >= 0 and self.noise_std >= 0 and self.colour_stops >= 0):
+            raise ValueError(f"exposure_stops, noise_std and colour_stops must be >= 0, got {self.exposure_stops}, "
+                             f"{self.noise_std}, {self.colour_stops}")
 
     # -- sizes ------------------------------------------------------------------------------------
     @property
@@ -265,6 +270,8 @@ class PatchSampler:
         gain = 2.0 ** (self.exposure_stops * (2.0 * rng.random(P) - 1.0))
         noise_std = self.noise_std * rng.random(P)
         noise_seed = int(rng.integers(0, 2**40))
+        # Last, so that the sensor jitter's draws stay the same whether the colour cast is on or off.
+        gain = gain[:, None] * 2.0 ** (self.colour_stops * (2.0 * rng.random((P, 3)) - 1.0))
         if not self.augment:
             quaternions = np.tile([1.0, 0.0, 0.0, 0.0], (Q, 1))
             focal_scales = np.ones(Q)
@@ -331,14 +338,15 @@ class PatchSampler:
 
     @property
     def sensor_jitter(self) -> bool:
-        """Whether exposure or noise jitter is on (off: the batches are the official ones bit for bit)."""
-        return self.exposure_stops > 0 or self.noise_std > 0
+        """Whether exposure, colour-cast or noise jitter is on (off: the batches are the official ones bit for
+        bit)."""
+        return self.exposure_stops > 0 or self.colour_stops > 0 or self.noise_std > 0
 
     def _sensor_jitter(self, image: torch.Tensor, b: dict) -> torch.Tensor:
-        """Exposure gain on linear light, then Gaussian sensor noise (each only if on); ``image`` (P, 3, h, w) in
-        [0, 1]."""
-        if self.exposure_stops > 0:
-            gain = b["gain"].float()[:, None, None, None]
+        """Exposure and colour-cast gains on linear light, then Gaussian sensor noise (each only if on);
+        ``image`` (P, 3, h, w) in [0, 1]."""
+        if self.exposure_stops > 0 or self.colour_stops > 0:
+            gain = b["gain"].float()[:, :, None, None]
             image = (image.clamp(0.0, 1.0).pow(2.2) * gain).clamp_(0.0, 1.0).pow_(1.0 / 2.2)
         if self.noise_std > 0:
             # One generator per batch, seeded by its items' seeds: the same batch gets the same noise.
@@ -433,7 +441,7 @@ class PatchDataset(Dataset):
     Returns a dict of numpy arrays, all with the item's P patches first: ``window`` (P, h, w, 3) uint8
     (zero padded to the largest window), ``window_origin``, ``origin`` (P, 2) int64, ``K_source``, ``K_patch``,
     ``R_aug``, ``R_patch`` (P, 3, 3), ``t_patch`` (P, 3) float64, ``warped`` (P,) bool, ``visible`` (P, L) bool,
-    ``photometric_offset`` (P, 3), ``gain`` (P,), ``noise_std`` (P,) float32, ``noise_seed`` (P,) (the item's seed,
+    ``photometric_offset`` (P, 3), ``gain`` (P, 3), ``noise_std`` (P,) float32, ``noise_seed`` (P,) (the item's seed,
     once per patch), ``frame`` (P,) and ``patch_landmark`` (P,) int64.
     """
 

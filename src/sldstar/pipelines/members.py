@@ -77,7 +77,7 @@ FitMember = Callable[[Path, str], Path]
 
 # data keys added after maps were trained, with the value that leaves the training as it was: left out of the key
 # at that value, so that the maps trained before they existed stay valid
-DATA_KEYS_OFF = {"exposure_stops": 0.0, "noise_std": 0.0}
+DATA_KEYS_OFF = {"exposure_stops": 0.0, "noise_std": 0.0, "colour_stops": 0.0}
 OPTIM_KEYS_OFF = {"ema_decay": None}  # the same for the optim keys
 # the trainer keys that change the kept network (how long it trains, in what precision); not the guard max_time
 TRAINER_KEYS = ("max_epochs", "max_steps", "limit_train_batches", "precision")

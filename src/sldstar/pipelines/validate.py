@@ -335,7 +335,7 @@ def _data(c: _Checker, data, model) -> None:
         "patch_size": integer(1), "positives": integer(0), "randoms": integer(0), "batch_size": integer(1),
         "augment": boolean(), "rotation_range": number(0), "focal_range": list_of(number(0, lo_open=True), 2),
         "max_outside": number(0, 1), "photometric": boolean(), "exposure_stops": number(0),
-        "noise_std": number(0), "sigma": optional(number(0, lo_open=True)),
+        "noise_std": number(0), "colour_stops": number(0), "sigma": optional(number(0, lo_open=True)),
         "num_workers": integer(0), "channels_last": boolean(), "val_max_images": optional(integer(1)),
         "eval_batch_size": integer(1), "pin_memory": boolean()})
     if data.get("positives") == 0 and data.get("randoms") == 0:
