@@ -95,8 +95,7 @@ MIN_CORRELATION = {"bfloat16": 0.95, "int8": 0.8}
 def test_low_precision_stays_close_to_float32(tiny_ensemble, runtime, precision):
     torch_ens = Ensemble.from_dir(tiny_ensemble)
     low = Ensemble.from_dir(tiny_ensemble, runtime=runtime, precision=precision)
-    # query images of the scene: int8 is calibrated on its train images, so uniform noise (whose activations leave
-    # the calibrated ranges) would measure the clipping of out-of-range inputs, not the quantization
+    # query images of the scene: the inputs int8 is calibrated for (on the scene's train images), not uniform noise
     for x in _query_images(tiny_ensemble, count=2):
         with torch.no_grad():
             ref, out = torch_ens.heatmaps(x), low.heatmaps(x)
