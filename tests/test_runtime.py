@@ -18,7 +18,7 @@ pytest.importorskip("openvino", reason="the exported runtimes need the deploy ex
 pytest.importorskip("onnxscript", reason="torch.onnx.export needs onnxscript (deploy extra)")
 
 from sldstar.localization.ensemble import Ensemble  # noqa: E402
-from sldstar.localization.runtime import RuntimeConfigError, export_ensemble  # noqa: E402
+from sldstar.localization.runtime import RuntimeConfigError, ensemble_calibration, export_ensemble  # noqa: E402
 from sldstar.pipelines.localize import evaluate_ensemble  # noqa: E402
 
 
@@ -35,20 +35,10 @@ def _test_image(ensemble: Ensemble, seed=0) -> torch.Tensor:
 
 
 def _query_images(ensemble_dir: Path, count: int) -> list[torch.Tensor]:
-    """``count`` test images of the ensemble's scene, (1, 3, H, W) float32 in [0, 1], decoded as a query is."""
-    from sldstar.data.datamodule import evenly_spaced
-    from sldstar.data.image_cache import load_resized_image
-    from sldstar.scene.indoor6 import Indoor6Scene
-
+    """``count`` test images of the ensemble's scene, each (1, 3, H, W) float32 in [0, 1], decoded as a query is."""
     manifest = json.loads((ensemble_dir / "ensemble.json").read_text())
-    scene = Indoor6Scene(manifest["scene"]["root"], manifest["scene"]["name"])
-    size = tuple(Ensemble.from_dir(ensemble_dir).image_size)
-    images = []
-    for i in evenly_spaced(scene.split_indices("test"), count):
-        frame = scene.frames[i]
-        image = load_resized_image(scene.image_path(frame.name), (frame.width, frame.height), size)
-        images.append(torch.from_numpy(image.transpose(2, 0, 1).astype(np.float32) / 255.0)[None])
-    return images
+    load, _ = ensemble_calibration(manifest, Ensemble.from_dir(ensemble_dir).image_size, count, split="test")
+    return [torch.from_numpy(image)[None] for image in load()]
 
 
 def _poses(path: Path) -> np.ndarray:

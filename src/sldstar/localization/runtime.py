@@ -248,15 +248,16 @@ def member_runner(module, checkpoint: Path, image_size, runtime: str, precision:
 
 
 # --- calibration ------------------------------------------------------------------------------------------------
-def ensemble_calibration(manifest: dict, image_size, count: int = CALIBRATION_IMAGES):
-    """(images loader, key) of the int8 calibration set: ``count`` evenly spaced train images of the ensemble's scene
-    at the network input size, (N, 3, H, W) float32 in [0, 1], decoded as localization decodes a query."""
+def ensemble_calibration(manifest: dict, image_size, count: int = CALIBRATION_IMAGES, split: str = "train"):
+    """(images loader, key) of the int8 calibration set: ``count`` evenly spaced ``split`` images (train: the
+    calibration set) of the ensemble's scene at the network input size, (N, 3, H, W) float32 in [0, 1], decoded as
+    localization decodes a query."""
     from sldstar.data.datamodule import evenly_spaced
     from sldstar.data.image_cache import load_resized_image
     from sldstar.scene.indoor6 import Indoor6Scene
 
     scene = Indoor6Scene(manifest["scene"]["root"], manifest["scene"]["name"])
-    frames = evenly_spaced(scene.split_indices("train"), count)
+    frames = evenly_spaced(scene.split_indices(split), count)
     names = [scene.image_names[i] for i in frames]
 
     def load() -> np.ndarray:
