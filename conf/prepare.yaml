@@ -15,3 +15,4 @@ prepare:
   sources: [mesh, sfm, sfm_depth]
   label_quality: true
   pictures: true
+  view_coverage_angle_deg: 30   # reports/view_coverage.md (conf/train.yaml says what it measures); null: none

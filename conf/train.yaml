@@ -42,3 +42,6 @@ prepare:
   sources: [mesh, sfm, sfm_depth]   # visibility sources prepare computes (train needs only visibility.source)
   label_quality: true               # synthetic scenes: precision/recall of each source vs the ground truth
   pictures: true
+  # reports/view_coverage.md: each val / test camera's distance to the training cameras, counting those whose
+  # optical axis is within this angle (deg) of its own as looking the same way; null: no report
+  view_coverage_angle_deg: 30

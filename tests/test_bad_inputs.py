@@ -27,8 +27,9 @@ from sldstar.io_utils import ArtifactError
 from sldstar.models.lightning_module import LandmarkDetectorModule
 from sldstar.scene.indoor6 import SceneFormatError
 
-STAGES = {"landmarks", "mesh", "visibility:mesh", "visibility:sfm_depth", "label_quality"}
-DOWNSTREAM_OF_CAMERAS = {"mesh", "visibility:mesh", "visibility:sfm_depth", "label_quality"}
+SFM_STAGES = {"landmarks", "mesh", "visibility:mesh", "visibility:sfm_depth", "label_quality"}  # read the SfM model
+STAGES = SFM_STAGES | {"view_coverage"}
+DOWNSTREAM_OF_CAMERAS = {"mesh", "visibility:mesh", "visibility:sfm_depth", "label_quality", "view_coverage"}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -119,8 +120,9 @@ EDITS = {
     # edit: (must run, must be skipped)
     "pose rotated 90 deg": (_rotate_pose, DOWNSTREAM_OF_CAMERAS, {"landmarks"}),
     "focal length +10 %": (_change_focal, DOWNSTREAM_OF_CAMERAS, {"landmarks"}),
-    "depth map edited": (_edit_depth, {"mesh", "visibility:mesh", "visibility:sfm_depth"}, {"landmarks"}),
-    "SfM point moved": (_move_sfm_point, STAGES, set()),
+    "depth map edited": (_edit_depth, {"mesh", "visibility:mesh", "visibility:sfm_depth"},
+                         {"landmarks", "view_coverage"}),
+    "SfM point moved": (_move_sfm_point, SFM_STAGES, {"view_coverage"}),
     "every input touched, none changed": (_touch_every_input, set(), STAGES),
     "nothing (a copy of the prepared scene)": (lambda scene: None, set(), STAGES),
 }

@@ -18,6 +18,9 @@ Outputs in the output folder (the Hydra run dir):
 - ``evaluation.json`` (the settings used) and ``ensemble_dir.txt``: the folder is a run folder that
   ``localize.py run_dir=`` evaluates again with the same settings.
 - ``poses.txt``: one line per image, columns documented in its header and in the README.
+- ``view_coverage.txt``: per image its distance to the nearest training camera and to the nearest one looking the
+  same way, beside its pose errors (sldstar.evaluation.view_coverage): whether a lost image is a view the training
+  images lack.
 - ``poses_colmap/``: the estimated poses of the localized images as a COLMAP text model (cameras.txt,
   images.txt, an empty points3D.txt), in the SfM model's world frame, named as the scene's image files.
 
@@ -44,6 +47,7 @@ from tqdm import tqdm
 
 from sldstar.data import image_cache  # called through the module: tests time a slowed-down decoder
 from sldstar.evaluation.metrics import detection_metrics, localization_metrics, pose_errors
+from sldstar.evaluation.view_coverage import VIEW_COVERAGE_FILE, view_coverage, view_coverage_table
 from sldstar.geometry import matrix_to_quat_wxyz, project
 from sldstar.io_utils import array_hash, atomic_path, atomic_write_text, config_hash, zip_problem
 from sldstar.landmarks import retriangulation
@@ -326,6 +330,9 @@ def evaluate_ensemble(run_dir, settings: EvaluationSettings | dict | None = None
     settings.write(out_dir)
     if out_dir.resolve() != ensemble_dir.resolve():
         atomic_write_text(out_dir / ENSEMBLE_POINTER, f"{ensemble_dir}\n")
+    coverage = view_coverage(R_gt, t_gt, *scene.poses(scene.split_indices("train")))
+    atomic_write_text(out_dir / VIEW_COVERAGE_FILE, view_coverage_table([scene.image_names[j] for j in frame_ids],
+                                                                        coverage, rot_err, trans_err))
     if truly_visible is not None:
         atomic_write_text(out_dir / "detections.txt", _detection_table(
             [scene.image_names[j] for j in frame_ids], det_uv, det_gt_uv, det_visible, truly_visible))

@@ -8,7 +8,8 @@ run with the same config does no work and a run with another config never reuses
                and the SfM-track labels -> landmarks/visibility-<N><tag>_sfm.txt
 3. mesh        monocular depth -> robust affine alignment to the SfM points -> TSDF fusion -> mesh/mesh-<h>.ply
 4. visibility  per label source (mesh | sfm_depth) -> landmarks/visibility-<N><tag>_<source>.txt
-5. report      label precision/recall against the synthetic ground truth; pictures (top view, patch mosaic)
+5. report      label precision/recall against the synthetic ground truth; pictures (top view, patch mosaic);
+               view coverage: each val / test camera's distance to the training cameras (any scene)
 
 ``<tag>`` is the configured tag followed by a hash of the selection config and the SfM model, so landmark sets
 made with different settings live side by side.
@@ -32,6 +33,7 @@ import numpy as np
 from omegaconf import DictConfig
 
 from sldstar.evaluation.pictures import draw_pictures, picture_paths
+from sldstar.evaluation.view_coverage import DEFAULT_MAX_ANGLE_DEG, coverage_report
 from sldstar.io_utils import array_hash, atomic_write_text, config_hash
 from sldstar.landmarks.selection import SelectionConfig, select_from_model, sfm_visibility
 from sldstar.pipelines.artifacts import (
@@ -437,6 +439,28 @@ def label_quality_stage(prepared: PreparedScene, scene_cfg: dict) -> Path | None
     return out
 
 
+def view_coverage_stage(scene: Indoor6Scene, inputs: SceneInputs | None = None,
+                        max_angle_deg: float = DEFAULT_MAX_ANGLE_DEG) -> Path:
+    """``reports/view_coverage.md`` / ``.json``: how far each val and test camera is from the training cameras
+    (sldstar.evaluation.view_coverage); reads every camera and the splits. Any scene with query poses (Indoor-6
+    ships them; a val session's distances say whether it can stand in for the test session's views)."""
+    inputs = inputs or SceneInputs(scene)
+    key = {"cameras": inputs.cameras, "frames": inputs.frames, "max_angle_deg": float(max_angle_deg),
+           **{split: inputs.split(split) for split in ("train", "val", "test")}}
+    inputs.save()
+    out = scene.scene_dir / "reports" / "view_coverage.md"
+
+    def compute():
+        text, data = coverage_report(scene, max_angle_deg=max_angle_deg)
+        atomic_write_text(out.with_suffix(".json"), json.dumps(data, indent=1))
+        atomic_write_text(out, text)
+
+    run_stage("view_coverage", [out, out.with_suffix(".json")], key, compute, lock_dir=scene.scene_dir,
+              digests=inputs.digests)
+    print(out.read_text())
+    return out
+
+
 def pictures_stage(prepared: PreparedScene) -> list[Path]:
     """The top view and the landmark patch mosaic; reads the landmarks, the SfM model, the mesh, the labels, the
     train cameras and the train images."""
@@ -459,8 +483,10 @@ def pictures_stage(prepared: PreparedScene) -> list[Path]:
 
 
 def prepare_scene(scene_cfg, sources=VISIBILITY_SOURCES, params: dict | None = None, label_quality: bool = True,
-                  pictures: bool = True, progress: bool = True) -> PreparedScene:
-    """Run every stage for ``sources`` (subset of mesh | sfm | sfm_depth); ``params[source]`` are its thresholds."""
+                  pictures: bool = True, progress: bool = True,
+                  view_coverage_angle_deg: float | None = DEFAULT_MAX_ANGLE_DEG) -> PreparedScene:
+    """Run every stage for ``sources`` (subset of mesh | sfm | sfm_depth); ``params[source]`` are its thresholds.
+    ``view_coverage_angle_deg``: the view-coverage report's angle (deg); None skips the report."""
     scene_cfg = _plain(scene_cfg)
     params = params or {}
     unknown = set(sources) - set(VISIBILITY_SOURCES) - {"file"}
@@ -483,6 +509,8 @@ def prepare_scene(scene_cfg, sources=VISIBILITY_SOURCES, params: dict | None = N
         label_quality_stage(prepared, scene_cfg)
     if pictures:
         pictures_stage(prepared)
+    if view_coverage_angle_deg is not None:
+        view_coverage_stage(scene, inputs, view_coverage_angle_deg)
     return prepared
 
 
@@ -500,13 +528,17 @@ def prepare_from_config(cfg: DictConfig) -> PreparedScene:
     """Preparation as configured in a train/prepare config (the selected visibility source always included)."""
     vis = cfg.visibility
     if vis.source == "file":
-        return released_labels(cfg.scene, vis)
+        prepared = released_labels(cfg.scene, vis)
+        if cfg.prepare.view_coverage_angle_deg is not None:
+            view_coverage_stage(prepared.scene, prepared.inputs, cfg.prepare.view_coverage_angle_deg)
+        return prepared
     sources = list(dict.fromkeys([*cfg.prepare.sources, vis.source]))
     # the other sources with their own group's thresholds (not the code defaults), the selected one as configured
     params = {s: _plain(c.params) for s, c in (cfg.prepare.get("source_configs") or {}).items()}
     params[vis.source] = _plain(vis.params)
     return prepare_scene(cfg.scene, sources, params, label_quality=cfg.prepare.label_quality,
-                         pictures=cfg.prepare.pictures)
+                         pictures=cfg.prepare.pictures,
+                         view_coverage_angle_deg=cfg.prepare.view_coverage_angle_deg)
 
 
 def run(cfg: DictConfig) -> None:

@@ -264,8 +264,9 @@ def _visibility(c: _Checker, prefix: str, vis) -> None:
 
 def _prepare(c: _Checker, prep) -> None:
     prep = c.table("prepare", prep, {"sources": list_of(choice(("mesh", "sfm", "sfm_depth"))),
-                                     "label_quality": boolean(), "pictures": boolean()},
-                   accepted=("sources", "label_quality", "pictures", "source_configs"))
+                                     "label_quality": boolean(), "pictures": boolean(),
+                                     "view_coverage_angle_deg": optional(number(0, 180, lo_open=True))},
+                   accepted=("sources", "label_quality", "pictures", "source_configs", "view_coverage_angle_deg"))
     for source, group in (prep.get("source_configs") or {}).items():
         _visibility(c, f"prepare.source_configs.{source}", group)
 
