@@ -87,6 +87,9 @@ def test_baseline_recovers_the_generator_poses(small_scene, small_models, tmp_pa
             assert dR == pytest.approx(float(rot), abs=1e-3) and dt == pytest.approx(float(trans), abs=1e-3)
             assert int(inliers) >= 12
     assert json.loads((tmp_path / "run" / "metrics.json").read_text())["num_images"] == 4
+    coverage = [line.split() for line in (tmp_path / "run" / "view_coverage.txt").read_text().splitlines()[1:]]
+    assert [c[0] for c in coverage] == [line.split()[0] for line in lines[1:]]
+    assert all(float(c[1]) >= 0 for c in coverage)
 
     # A second run reuses the three stages (nothing is extracted, matched or clustered again).
     def fail(*args, **kwargs):

@@ -10,15 +10,19 @@ about (docs/cpu_training.md, "Seed 6's lost stretch"). Two distances per query i
   (inf when none is).
 
 Poses are cam_from_world (x_cam = R x_world + t), as the scene's ``pose.txt`` files hold them. Prepare writes a
-scene's report (``reports/view_coverage.md`` / ``.json``); each evaluation writes ``view_coverage.txt`` beside its
-``poses.txt`` with the pose errors, so that a lost image can be read against its distance from the training views.
+scene's report (``reports/view_coverage.md`` / ``.json``); each evaluation (an ensemble's, the SIFT baseline's)
+writes ``view_coverage.txt`` beside its ``poses.txt`` with the pose errors, so that a lost image can be read against
+its distance from the training views.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+
+from sldstar.io_utils import atomic_write_text
 
 #: The default angle between optical axes within which a training camera counts as looking the same way (deg).
 DEFAULT_MAX_ANGLE_DEG = 30.0
@@ -130,3 +134,15 @@ def view_coverage_table(image_names, coverage: ViewCoverage, rot_err_deg, trans_
         lines.append(f"{name} {coverage.nearest_camera_m[row]:.4f} {coverage.nearest_view_m[row]:.4f} "
                      f"{rot_err_deg[row]:.4f} {trans_err_m[row]:.4f}")
     return "\n".join(lines) + "\n"
+
+
+def write_view_coverage(out_dir, scene, frame_ids, rot_err_deg, trans_err_m,
+                        max_angle_deg: float = DEFAULT_MAX_ANGLE_DEG) -> Path:
+    """``<out_dir>/view_coverage.txt`` of an evaluation of the images ``frame_ids`` (n,) of ``scene``, with their
+    pose errors (n,) in degrees and metres; distances against the scene's train images."""
+    R, t = scene.poses(frame_ids)
+    coverage = view_coverage(R, t, *scene.poses(scene.split_indices("train")), max_angle_deg)
+    path = Path(out_dir) / VIEW_COVERAGE_FILE
+    atomic_write_text(path, view_coverage_table([scene.image_names[j] for j in frame_ids], coverage, rot_err_deg,
+                                                trans_err_m))
+    return path

@@ -33,6 +33,7 @@ import numpy as np
 from omegaconf import DictConfig
 
 from sldstar.evaluation.metrics import localization_metrics, pose_errors
+from sldstar.evaluation.view_coverage import write_view_coverage
 from sldstar.io_utils import atomic_path, config_hash
 from sldstar.pipelines.artifacts import DIGESTS_FILE, FileDigests, plain_config, run_stage
 from sldstar.pipelines.localize import metrics_table, write_evaluation
@@ -268,7 +269,8 @@ class SiftLocalizer:
 
 def evaluate_baseline(scene: Indoor6Scene, cfg, models_dir, out_dir, split: str = "test",
                       max_images: int | None = None, progress: bool = True) -> dict:
-    """Build (or reuse) the map and localize every image of ``split``; writes metrics.json and poses.txt."""
+    """Build (or reuse) the map and localize every image of ``split``; writes metrics.json, poses.txt and
+    view_coverage.txt."""
     from tqdm import tqdm
 
     cfg = plain_config(cfg)
@@ -317,6 +319,7 @@ def evaluate_baseline(scene: Indoor6Scene, cfg, models_dir, out_dir, split: str 
     })
     write_evaluation(out_dir, metrics, [scene.image_names[j] for j in ids], success, rot_err, trans_err,
                      num_matches, num_inliers, R_est, t_est)
+    write_view_coverage(out_dir, scene, ids, rot_err, trans_err)
     print(metrics_table(f"{scene.name} ({METHOD})", metrics))
     return metrics
 

@@ -47,7 +47,7 @@ from tqdm import tqdm
 
 from sldstar.data import image_cache  # called through the module: tests time a slowed-down decoder
 from sldstar.evaluation.metrics import detection_metrics, localization_metrics, pose_errors
-from sldstar.evaluation.view_coverage import VIEW_COVERAGE_FILE, view_coverage, view_coverage_table
+from sldstar.evaluation.view_coverage import write_view_coverage
 from sldstar.geometry import matrix_to_quat_wxyz, project
 from sldstar.io_utils import array_hash, atomic_path, atomic_write_text, config_hash, zip_problem
 from sldstar.landmarks import retriangulation
@@ -330,9 +330,7 @@ def evaluate_ensemble(run_dir, settings: EvaluationSettings | dict | None = None
     settings.write(out_dir)
     if out_dir.resolve() != ensemble_dir.resolve():
         atomic_write_text(out_dir / ENSEMBLE_POINTER, f"{ensemble_dir}\n")
-    coverage = view_coverage(R_gt, t_gt, *scene.poses(scene.split_indices("train")))
-    atomic_write_text(out_dir / VIEW_COVERAGE_FILE, view_coverage_table([scene.image_names[j] for j in frame_ids],
-                                                                        coverage, rot_err, trans_err))
+    write_view_coverage(out_dir, scene, frame_ids, rot_err, trans_err)
     if truly_visible is not None:
         atomic_write_text(out_dir / "detections.txt", _detection_table(
             [scene.image_names[j] for j in frame_ids], det_uv, det_gt_uv, det_visible, truly_visible))
