@@ -138,3 +138,24 @@ def test_the_configured_angle_reaches_the_report_and_null_writes_none(tiny_prepa
     report.unlink()
     prepare_from_config(compose_config("prepare", [*base, "prepare.view_coverage_angle_deg=null"]))
     assert not report.exists()
+
+
+def test_test_views_beyond_every_val_view_are_named(tiny_prepared, monkeypatch):
+    from sldstar.evaluation import view_coverage as module
+    from sldstar.evaluation.view_coverage import beyond_val_views
+
+    assert list(beyond_val_views(np.array([0.2, 0.5]), np.array([0.6, 0.5, np.inf, 0.1]))) == [0, 2]
+    assert len(beyond_val_views(np.array([0.2, np.inf]), np.array([0.6, np.inf]))) == 0
+    scene = tiny_prepared.scene
+    n_val, n_test = len(scene.split_indices("val")), len(scene.split_indices("test"))
+    val = np.full(n_val, 0.3)
+    test = np.full(n_test, 0.1)
+    test[-1] = 0.9
+    fake = {"val": module.ViewCoverage(val, val, 30.0), "test": module.ViewCoverage(test, test, 30.0)}
+    monkeypatch.setattr(module, "coverage_of_split", lambda s, split, angle: fake[split])
+    text, data = coverage_report(scene)
+    last_test = scene.image_names[scene.split_indices("test")[-1]]
+    assert data["test_beyond_val"] == {"val_farthest_view_m": 0.3, "images": [last_test]}
+    assert f"1 of the {n_test} test images are farther from a training view than every val image" in text
+    test[-1] = 0.2
+    assert "No test image is farther" in coverage_report(scene)[0]

@@ -96,12 +96,13 @@ def coverage_report(scene, splits=("val", "test"), max_angle_deg: float = DEFAUL
              "looks that way). Distances in metres, in the poses' units.", "",
              "| split | images | nearest camera: median / p90 / max | nearest view: median / p90 / max | "
              "no view within the angle |", "|---|---|---|---|---|"]
-    data, farthest_lines = {"max_angle_deg": float(max_angle_deg), "splits": {}}, []
+    data, farthest_lines, views = {"max_angle_deg": float(max_angle_deg), "splits": {}}, [], {}
     for split in splits:
         ids = scene.split_indices(split)
         if len(ids) == 0:
             continue
         cov = coverage_of_split(scene, split, max_angle_deg)
+        views[split] = (ids, cov.nearest_view_m)
         summary = coverage_summary(cov)
         cam, view = summary["nearest_camera"], summary["nearest_view"]
         lines.append(f"| {split} | {len(ids)} | {_metres(cam['median_m'])} / {_metres(cam['p90_m'])} / "
@@ -115,10 +116,29 @@ def coverage_report(scene, splits=("val", "test"), max_angle_deg: float = DEFAUL
                            kind="stable")[:farthest]
         farthest_lines += [f"| {split} | {names[k]} | {_metres(cov.nearest_camera_m[k])} | "
                            f"{_metres(cov.nearest_view_m[k])} |" for k in order]
+    if "val" in views and "test" in views:
+        beyond = beyond_val_views(views["val"][1], views["test"][1])
+        names = [scene.image_names[j] for j in views["test"][0][beyond]]
+        reach = float(views["val"][1].max())
+        data["test_beyond_val"] = {"val_farthest_view_m": reach, "images": names}
+        if names:
+            verdict = (f"{len(names)} of the {len(views['test'][0])} test images are farther from a training view "
+                       f"than every val image (nearest view beyond {reach:.2f} m): settings chosen on the val session "
+                       f"have not met such views ({', '.join(names)}).")
+        else:
+            verdict = ("No test image is farther from a training view than every val image: the val session reaches "
+                       "as far from the training views as the test session does.")
+        lines += ["", verdict]
     if farthest_lines:
         lines += ["", f"The {farthest} images of each split farthest from a training view:", "",
                   "| split | image | nearest camera | nearest view |", "|---|---|---|---|", *farthest_lines]
     return "\n".join(lines) + "\n", data
+
+
+def beyond_val_views(val_view_m: np.ndarray, test_view_m: np.ndarray) -> np.ndarray:
+    """Positions of the test images whose nearest view (m) is farther than every val image's (inf counts as
+    farthest: a test image no training camera looks like is beyond a val session that has none such)."""
+    return np.flatnonzero(np.asarray(test_view_m) > np.max(val_view_m))
 
 
 VIEW_COVERAGE_FILE = "view_coverage.txt"  # an evaluation's per-image table (sldstar.pipelines.localize)
