@@ -233,6 +233,39 @@ def test_val_light_test_draws_the_val_session_as_the_test_session_and_leaves_the
         SyntheticSceneConfig(val_light="dark")
 
 
+def test_val_views_far_walks_the_val_session_farthest_from_the_training_views_and_leaves_the_others_alone():
+    """val_views=far: the val session is the candidate walk with the largest median distance to a training camera
+    looking its way, at least as far as the default walk (candidate 0); the training and test walks are unchanged."""
+    from sldstar.evaluation.view_coverage import view_coverage
+    from sldstar.scene.synthetic.generate import farthest_walk, plan_sessions, plan_trajectories
+    from sldstar.scene.synthetic.trajectory import Coverage
+
+    cfg, world, _, caster = _world(seed=2, num_train_sessions=2, num_val_sessions=1, num_test_sessions=1,
+                                   images_per_train_session=12, images_per_eval_session=8)
+    far = replace(cfg, val_views="far")
+    sessions = plan_sessions(cfg)
+    before, after = plan_trajectories(world, caster, cfg, sessions), plan_trajectories(world, caster, far, sessions)
+    assert [s.split for s in sessions] == ["train", "train", "val", "test"]
+    for k in (0, 1, 3):
+        np.testing.assert_array_equal(after[k].R, before[k].R)
+        np.testing.assert_array_equal(after[k].t, before[k].t)
+    R_train, t_train = np.concatenate([before[0].R, before[1].R]), np.concatenate([before[0].t, before[1].t])
+
+    def median_view(walk):
+        return float(np.median(view_coverage(walk.R, walk.t, R_train, t_train).nearest_view_m))
+
+    coverage = Coverage(world)
+    for tr in before[:2]:
+        coverage.add_views(caster, tr.R, tr.t, cfg)
+    one = farthest_walk(world, caster, cfg, sessions[2], coverage, before[:2], candidates=1)
+    np.testing.assert_array_equal(one.t, before[2].t)  # candidate 0 is the default walk
+    assert median_view(after[2]) >= median_view(before[2])
+    assert not np.array_equal(after[2].t, before[2].t)  # of 8 walks, another is the farthest (seed 2)
+    assert "val_views" in far.identity() and "val_views" not in cfg.identity()
+    with pytest.raises(SyntheticConfigError, match="val_views"):
+        SyntheticSceneConfig(val_views="near")
+
+
 def test_val_light_test_rewrites_the_val_images_only(tmp_path):
     """The small stable scene with val_light=test: its train and test images and every depth map are those of the
     default (STABLE_*), its two val images (sessions 3, names 6 and 7) are not."""

@@ -22,8 +22,12 @@ DIFFICULTY_FIELDS = ("windows_per_room", "sun_intensity", "sky_intensity", "lamp
 #: How the validation sessions are lit (``val_light``): like the training sessions (the default), or drawn the way
 #: the test session is, so that settings chosen on val face test-like light.
 VAL_LIGHTS = ("training", "test")
+#: Where the validation sessions walk (``val_views``): a walk planned as every session's is (the default), or the
+#: walk farthest from the training views of several planned ones, so that settings chosen on val face views the
+#: training sessions lack, as some test walks do (sldstar.scene.synthetic.generate.farthest_walk).
+VAL_VIEWS = ("any", "far")
 #: Fields added after scenes were generated, left out of :meth:`SyntheticSceneConfig.identity` at their defaults.
-OPTIONAL_FIELDS = (*DIFFICULTY_FIELDS, "val_light")
+OPTIONAL_FIELDS = (*DIFFICULTY_FIELDS, "val_light", "val_views")
 
 
 class SyntheticConfigError(ValueError):
@@ -101,6 +105,7 @@ class SyntheticSceneConfig:
     lamps_off_probability: float = 0.0  # chance that a training / validation session has every ceiling lamp off
     test_light_scale: float = 1.0  # < 1: the test session is an evening one: no daylight, lamps and ambient dimmed
     val_light: str = "training"  # "test": each val session lit as a test session is drawn (tinted, one lamp off, ...)
+    val_views: str = "any"  # "far": each val session the walk farthest from the training views of several planned
     # camera
     auto_exposure: bool = False  # meter every image (clipped gain 1/4..4) instead of one exposure per session
     sensor_photons: float = 0.0  # > 0: Poisson-Gaussian noise; electrons at linear value 1 under typical light
@@ -173,6 +178,7 @@ class SyntheticSceneConfig:
         need(0.0 <= self.lamps_off_probability <= 1.0, "lamps_off_probability", "a probability in [0, 1]")
         need(0.0 < self.test_light_scale <= 1.0, "test_light_scale", "in (0, 1]")
         need(self.val_light in VAL_LIGHTS, "val_light", f"one of {VAL_LIGHTS}")
+        need(self.val_views in VAL_VIEWS, "val_views", f"one of {VAL_VIEWS}")
         need(self.sensor_photons >= 0 and self.read_noise_electrons >= 0, "sensor_photons",
              ">= 0 (and read_noise_electrons too)")
         need(self.motion_blur_px >= 0 and self.defocus_px >= 0, "motion_blur_px", ">= 0 (and defocus_px too)")

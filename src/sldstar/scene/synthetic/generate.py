@@ -170,16 +170,45 @@ def session_lightings(world: World, cfg: SyntheticSceneConfig, sessions: list[Se
     return [out[s.session_id] for s in sessions]
 
 
+VAL_WALK_CANDIDATES = 8  # walks planned for each val session with val_views=far (planning is cheap: ~0.1 s each)
+
+
+def farthest_walk(world: World, caster: Raycaster, cfg: SyntheticSceneConfig, session: Session, coverage: Coverage,
+                  train: list[Trajectory], candidates: int = VAL_WALK_CANDIDATES) -> Trajectory:
+    """Of ``candidates`` walks planned for a query session (the first from the session's own stream, the walk it
+    gets with val_views=any), the one whose cameras are farthest from the training cameras looking their way: the
+    largest median of sldstar.evaluation.view_coverage's nearest_view_m."""
+    from sldstar.evaluation.view_coverage import view_coverage
+
+    R_train, t_train = np.concatenate([tr.R for tr in train]), np.concatenate([tr.t for tr in train])
+    best, best_score = None, -np.inf
+    for k in range(candidates):
+        keys = (session.session_id,) if k == 0 else (session.session_id, k)
+        walk = plan_trajectory(world, caster, cfg, session.num_frames, _rng(cfg, _STREAM_TRAJECTORY, *keys),
+                               coverage)
+        score = float(np.median(view_coverage(walk.R, walk.t, R_train, t_train).nearest_view_m))
+        if score > best_score:
+            best, best_score = walk, score
+    return best
+
+
 def plan_trajectories(world: World, caster: Raycaster, cfg: SyntheticSceneConfig,
                       sessions: list[Session]) -> list[Trajectory]:
     """Trajectories of all sessions: the training sessions, then the validation and test sessions, which keep
-    their views on what the training sessions mapped (see trajectory.Coverage)."""
+    their views on what the training sessions mapped (see trajectory.Coverage); with val_views=far each val
+    session walks the farthest of several walks from the training views (:func:`farthest_walk`). Every session
+    draws from its own random stream, so the option changes the val sessions only."""
     coverage = Coverage(world)
     out: dict[int, Trajectory] = {}
     for s in sorted(sessions, key=lambda s: s.split != "train"):  # training sessions first
         train = s.split == "train"
-        out[s.session_id] = plan_trajectory(world, caster, cfg, s.num_frames,
-                                            _rng(cfg, _STREAM_TRAJECTORY, s.session_id), None if train else coverage)
+        if s.split == "val" and cfg.val_views == "far":
+            trained = [out[o.session_id] for o in sessions if o.split == "train"]
+            out[s.session_id] = farthest_walk(world, caster, cfg, s, coverage, trained)
+        else:
+            out[s.session_id] = plan_trajectory(world, caster, cfg, s.num_frames,
+                                                _rng(cfg, _STREAM_TRAJECTORY, s.session_id),
+                                                None if train else coverage)
         if train:
             coverage.add_views(caster, out[s.session_id].R, out[s.session_id].t, cfg)
     return [out[s.session_id] for s in sessions]
