@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sldstar.geometry import camera_center
 from sldstar.io_utils import atomic_write_text
 
 #: The default angle between optical axes within which a training camera counts as looking the same way (deg).
@@ -38,9 +39,9 @@ class ViewCoverage:
 
 
 def centres_and_axes(R_M33: np.ndarray, t_M3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Camera centres C = -R^T t (M, 3) and unit optical axes R^T (0, 0, 1) (M, 3) in world coordinates."""
+    """Camera centres (M, 3) and unit optical axes R^T (0, 0, 1) (M, 3) in world coordinates."""
     R, t = np.asarray(R_M33, np.float64).reshape(-1, 3, 3), np.asarray(t_M3, np.float64).reshape(-1, 3)
-    return -np.einsum("mji,mj->mi", R, t), R[:, 2, :]
+    return np.array([camera_center(Ri, ti) for Ri, ti in zip(R, t, strict=True)]).reshape(-1, 3), R[:, 2, :]
 
 
 def view_coverage(R_query, t_query, R_train, t_train, max_angle_deg: float = DEFAULT_MAX_ANGLE_DEG) -> ViewCoverage:
@@ -67,7 +68,7 @@ def coverage_of_split(scene, split: str, max_angle_deg: float = DEFAULT_MAX_ANGL
 
 def _stats(values: np.ndarray) -> dict:
     finite = values[np.isfinite(values)]
-    if len(finite) == 0:
+    if len(finite) == 0:  # np.quantile of all-inf values is NaN (inf - inf), not inf
         return {"median_m": float("inf"), "p90_m": float("inf"), "max_finite_m": float("nan"),
                 "none_within_angle": int(len(values))}
     return {"median_m": float(np.median(values)), "p90_m": float(np.quantile(values, 0.9)),
@@ -112,8 +113,7 @@ def coverage_report(scene, splits=("val", "test"), max_angle_deg: float = DEFAUL
         data["splits"][split] = {**summary, "per_image": {
             n: {"nearest_camera_m": float(c), "nearest_view_m": float(v)}
             for n, c, v in zip(names, cov.nearest_camera_m, cov.nearest_view_m, strict=True)}}
-        order = np.argsort(-np.where(np.isfinite(cov.nearest_view_m), cov.nearest_view_m, np.finfo(float).max),
-                           kind="stable")[:farthest]
+        order = np.argsort(-cov.nearest_view_m, kind="stable")[:farthest]  # inf (no view) first
         farthest_lines += [f"| {split} | {names[k]} | {_metres(cov.nearest_camera_m[k])} | "
                            f"{_metres(cov.nearest_view_m[k])} |" for k in order]
     if "val" in views and "test" in views:

@@ -483,10 +483,8 @@ def pictures_stage(prepared: PreparedScene) -> list[Path]:
 
 
 def prepare_scene(scene_cfg, sources=VISIBILITY_SOURCES, params: dict | None = None, label_quality: bool = True,
-                  pictures: bool = True, progress: bool = True,
-                  view_coverage_angle_deg: float | None = DEFAULT_MAX_ANGLE_DEG) -> PreparedScene:
-    """Run every stage for ``sources`` (subset of mesh | sfm | sfm_depth); ``params[source]`` are its thresholds.
-    ``view_coverage_angle_deg``: the view-coverage report's angle (deg); None skips the report."""
+                  pictures: bool = True, progress: bool = True) -> PreparedScene:
+    """Run every stage for ``sources`` (subset of mesh | sfm | sfm_depth); ``params[source]`` are its thresholds."""
     scene_cfg = _plain(scene_cfg)
     params = params or {}
     unknown = set(sources) - set(VISIBILITY_SOURCES) - {"file"}
@@ -509,8 +507,6 @@ def prepare_scene(scene_cfg, sources=VISIBILITY_SOURCES, params: dict | None = N
         label_quality_stage(prepared, scene_cfg)
     if pictures:
         pictures_stage(prepared)
-    if view_coverage_angle_deg is not None:
-        view_coverage_stage(scene, inputs, view_coverage_angle_deg)
     return prepared
 
 
@@ -529,16 +525,16 @@ def prepare_from_config(cfg: DictConfig) -> PreparedScene:
     vis = cfg.visibility
     if vis.source == "file":
         prepared = released_labels(cfg.scene, vis)
-        if cfg.prepare.view_coverage_angle_deg is not None:
-            view_coverage_stage(prepared.scene, prepared.inputs, cfg.prepare.view_coverage_angle_deg)
-        return prepared
-    sources = list(dict.fromkeys([*cfg.prepare.sources, vis.source]))
-    # the other sources with their own group's thresholds (not the code defaults), the selected one as configured
-    params = {s: _plain(c.params) for s, c in (cfg.prepare.get("source_configs") or {}).items()}
-    params[vis.source] = _plain(vis.params)
-    return prepare_scene(cfg.scene, sources, params, label_quality=cfg.prepare.label_quality,
-                         pictures=cfg.prepare.pictures,
-                         view_coverage_angle_deg=cfg.prepare.view_coverage_angle_deg)
+    else:
+        sources = list(dict.fromkeys([*cfg.prepare.sources, vis.source]))
+        # the other sources with their own group's thresholds (not the code defaults), the selected one as configured
+        params = {s: _plain(c.params) for s, c in (cfg.prepare.get("source_configs") or {}).items()}
+        params[vis.source] = _plain(vis.params)
+        prepared = prepare_scene(cfg.scene, sources, params, label_quality=cfg.prepare.label_quality,
+                                 pictures=cfg.prepare.pictures)
+    if cfg.prepare.view_coverage_angle_deg is not None:  # any scene, any labels: it reads only the cameras
+        view_coverage_stage(prepared.scene, prepared.inputs, cfg.prepare.view_coverage_angle_deg)
+    return prepared
 
 
 def run(cfg: DictConfig) -> None:

@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 from tqdm.auto import tqdm
 
+from sldstar.evaluation.view_coverage import view_coverage
 from sldstar.io_utils import atomic_write_bytes, atomic_write_text, config_hash
 from sldstar.scene.colmap import oracle_model, reconstruct_with_known_poses, write_model
 from sldstar.scene.indoor6 import (
@@ -178,8 +179,6 @@ def farthest_walk(world: World, caster: Raycaster, cfg: SyntheticSceneConfig, se
     """Of ``candidates`` walks planned for a query session (the first from the session's own stream, the walk it
     gets with val_views=any), the one whose cameras are farthest from the training cameras looking their way: the
     largest median of sldstar.evaluation.view_coverage's nearest_view_m."""
-    from sldstar.evaluation.view_coverage import view_coverage
-
     R_train, t_train = np.concatenate([tr.R for tr in train]), np.concatenate([tr.t for tr in train])
     best, best_score = None, -np.inf
     for k in range(candidates):
