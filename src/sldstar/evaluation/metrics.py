@@ -114,6 +114,17 @@ def pose_errors(R_est, t_est, R_gt, t_gt, success) -> tuple[np.ndarray, np.ndarr
     return rot, trans
 
 
+def within(rot_err_deg: np.ndarray, trans_err_m: np.ndarray, max_trans_m: float | None,
+           max_rot_deg: float | None) -> np.ndarray:
+    """(n,) bool: which images are within both thresholds (strict ``<``; None: no threshold on that error)."""
+    passed = np.ones(len(rot_err_deg), dtype=bool)
+    if max_trans_m is not None:
+        passed &= trans_err_m < max_trans_m
+    if max_rot_deg is not None:
+        passed &= rot_err_deg < max_rot_deg
+    return passed
+
+
 def localization_metrics(rot_err_deg, trans_err_m) -> dict:
     """Recalls (fractions, strict ``<``), medians and counts; keys ``LOCALIZATION_METRIC_KEYS``.
 
@@ -126,14 +137,8 @@ def localization_metrics(rot_err_deg, trans_err_m) -> dict:
     if rot.ndim != 1 or rot.shape != trans.shape or len(rot) == 0:
         raise MetricsInputError(f"rot_err_deg and trans_err_m must be equal-length non-empty 1-D arrays, got "
                                 f"{rot.shape} and {trans.shape}")
-    metrics = {}
-    for name, max_trans_m, max_rot_deg in RECALL_THRESHOLDS:
-        passed = np.ones(len(rot), dtype=bool)
-        if max_trans_m is not None:
-            passed &= trans < max_trans_m
-        if max_rot_deg is not None:
-            passed &= rot < max_rot_deg
-        metrics[name] = float(passed.mean())
+    metrics = {name: float(within(rot, trans, max_trans_m, max_rot_deg).mean())
+               for name, max_trans_m, max_rot_deg in RECALL_THRESHOLDS}
     metrics["median_rot_err_deg"] = _median(rot)
     metrics["median_trans_err_cm"] = _median(trans) * 100.0
     metrics["num_images"] = len(rot)
