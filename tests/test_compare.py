@@ -5,8 +5,15 @@ import math
 import numpy as np
 import pytest
 
-from sldstar.evaluation.compare import (CompareInputError, compare, comparison_table, main, mcnemar_p_value,
-                                        read_pose_errors, wilson_interval)
+from sldstar.evaluation.compare import (
+    CompareInputError,
+    compare,
+    comparison_table,
+    main,
+    mcnemar_p_value,
+    read_pose_errors,
+    wilson_interval,
+)
 from sldstar.pipelines.localize import write_evaluation
 
 
