@@ -162,6 +162,22 @@ def test_colour_augmentation_group_keys_only_the_cast():
     assert data_key(colour.data)["colour_stops"] == colour.data.colour_stops
 
 
+def test_colour_views_is_the_cast_plus_the_wider_jitter():
+    from sldstar.pipelines.members import data_key
+
+    official = _compose(["experiment=cpu_reference"])
+    both = _compose(["experiment=cpu_reference", "augmentation=colour_views"])
+    by_keys = _compose(["experiment=cpu_reference", "augmentation=colour", "data.rotation_range=0.3",
+                        "data.focal_range=[0.75,1.33]"])
+    assert both.data.colour_stops == _compose(["augmentation=colour"]).data.colour_stops > 0
+    assert both.data.rotation_range == 0.3 > official.data.rotation_range
+    assert list(both.data.focal_range) == [0.75, 1.33] and list(official.data.focal_range) == [0.9, 1.1]
+    # the members trained by the keys (docs/cpu_training.md's trials) are the option's: one member key
+    assert data_key(both.data) == data_key(by_keys.data) != data_key(official.data)
+    changed = {k for k in data_key(both.data) if data_key(both.data)[k] != data_key(official.data).get(k)}
+    assert changed == {"colour_stops", "rotation_range", "focal_range"}
+
+
 def test_sensor_augmentation_group_sets_the_jitter_and_keys_only_what_it_changes():
     from sldstar.pipelines.members import data_key
 
