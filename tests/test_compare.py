@@ -75,6 +75,23 @@ def test_paired_counts_from_evaluation_folders(tmp_path):
     assert "| 2 cm / 2 deg | 97.5 (" in table and "| only new | only old |" in table
 
 
+def test_errors_read_back_give_the_evaluations_own_recalls(tmp_path):
+    """Errors a hair inside a threshold (0.019996 m, 1.99996 deg) stay inside it through poses.txt, as
+    metrics.json counted them; the file's numbers are the evaluation's, not rounded copies."""
+    from sldstar.evaluation.metrics import localization_metrics
+
+    rot = np.array([0.5, 1.99996, 0.5, 180.0])
+    trans = np.array([0.019996, 0.01, 0.049999, np.inf])
+    names = [f"image-{i:06d}.color.jpg" for i in range(4)]
+    errors = read_pose_errors(write_poses(tmp_path / "a", names, rot, trans))
+    assert np.array_equal(errors.rot_err_deg, rot) and np.array_equal(errors.trans_err_m, trans)
+    rows = {r.name: r for r in compare(errors, errors)}
+    expected = localization_metrics(rot, trans)
+    for name in ("recall_2cm_2deg", "recall_5cm_5deg"):
+        assert rows[name].recall_a == pytest.approx(expected[name])
+    assert rows["recall_2cm_2deg"].recall_a == pytest.approx(2 / 4)
+
+
 def test_other_images_are_refused(tmp_path):
     a = read_pose_errors(write_poses(tmp_path / "a", ["x.jpg", "y.jpg"], [1, 1], [0.01, 0.01]))
     b = read_pose_errors(write_poses(tmp_path / "b", ["x.jpg", "z.jpg"], [1, 1], [0.01, 0.01]))

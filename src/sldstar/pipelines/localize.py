@@ -70,6 +70,13 @@ POSES_HEADER = ("# image_name success rot_err_deg trans_err_m num_detections num
 COLMAP_DIR = "poses_colmap"  # the estimated poses as a COLMAP text model
 
 
+def exact_error(value: float) -> str:
+    """A pose error as ``poses.txt`` writes it: the shortest text that reads back as the same float, so that
+    re-thresholding the file (src/compare.py) gives metrics.json's recalls; 4 decimals would put an error of
+    0.01996 m at 0.0200, outside 2 cm."""
+    return repr(float(value))
+
+
 def resolve_device(device: str) -> str:
     if device == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
@@ -379,7 +386,7 @@ def write_evaluation(out_dir, metrics: dict, image_names: list[str], success, ro
     lines = [POSES_HEADER]
     for row, name in enumerate(image_names):
         q, tt = matrix_to_quat_wxyz(R_est[row]), t_est[row]
-        lines.append(f"{name} {int(success[row])} {rot_err[row]:.4f} {trans_err[row]:.4f} "
+        lines.append(f"{name} {int(success[row])} {exact_error(rot_err[row])} {exact_error(trans_err[row])} "
                      f"{num_detections[row]} {num_inliers[row]} " + " ".join(f"{v:.8f}" for v in (*q, *tt)))
     atomic_write_text(out_dir / "poses.txt", "\n".join(lines) + "\n")
 
