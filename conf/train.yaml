@@ -14,7 +14,9 @@ defaults:
   - partition: default
   - ensemble: 30x2
   - data: default
-  - augmentation: official   # official (colour offsets) | sensor (+ exposure error and sensor noise) | colour (+ colour cast) | colour_views (+ colour cast, wider view jitter)
+  # official (colour offsets) | sensor (+ exposure error and sensor noise) | colour (+ colour cast) |
+  # colour_views (+ colour cast and wider view jitter)
+  - augmentation: official
   - optim: official
   - loss: mse            # mse (official) | focal; sets optim.loss and model.output_activation together
   - trainer: cpu
