@@ -105,9 +105,9 @@ def test_an_evaluation_writes_each_image_s_distances_beside_its_errors(tiny_ense
     rows = [line.split() for line in (run_dir / VIEW_COVERAGE_FILE).read_text().splitlines()[1:]]
     poses = [line.split() for line in (run_dir / "poses.txt").read_text().splitlines()[1:]]
     assert [r[0] for r in rows] == [p[0] for p in poses]
-    # the pose errors are those of poses.txt; the distances those of the scene's cameras
-    np.testing.assert_allclose([[float(v) for v in r[3:5]] for r in rows], [[float(v) for v in p[2:4]] for p in poses],
-                               atol=1e-4)
+    # the pose errors are those of poses.txt, to the last digit (both re-threshold to metrics.json's recalls); the
+    # distances those of the scene's cameras
+    assert [r[3:5] for r in rows] == [p[2:4] for p in poses]
     from sldstar.localization.ensemble import find_ensemble_dir
     from sldstar.pipelines.localize import ensemble_scene
 

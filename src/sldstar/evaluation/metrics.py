@@ -114,6 +114,13 @@ def pose_errors(R_est, t_est, R_gt, t_gt, success) -> tuple[np.ndarray, np.ndarr
     return rot, trans
 
 
+def exact_error(value: float) -> str:
+    """A pose error as ``poses.txt`` and ``view_coverage.txt`` write it: the shortest text that reads back as the
+    same float, so that re-thresholding the file (src/compare.py) gives metrics.json's recalls; 4 decimals would put
+    an error of 0.01996 m at 0.0200, outside 2 cm."""
+    return repr(float(value))
+
+
 def within(rot_err_deg: np.ndarray, trans_err_m: np.ndarray, max_trans_m: float | None,
            max_rot_deg: float | None) -> np.ndarray:
     """(n,) bool: which images are within both thresholds (strict ``<``; None: no threshold on that error)."""

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sldstar.evaluation.metrics import exact_error
 from sldstar.geometry import camera_center
 from sldstar.io_utils import atomic_write_text
 
@@ -152,7 +153,7 @@ def view_coverage_table(image_names, coverage: ViewCoverage, rot_err_deg, trans_
     lines = [VIEW_COVERAGE_HEADER.format(angle=coverage.max_angle_deg)]
     for row, name in enumerate(image_names):
         lines.append(f"{name} {coverage.nearest_camera_m[row]:.4f} {coverage.nearest_view_m[row]:.4f} "
-                     f"{rot_err_deg[row]:.4f} {trans_err_m[row]:.4f}")
+                     f"{exact_error(rot_err_deg[row])} {exact_error(trans_err_m[row])}")
     return "\n".join(lines) + "\n"
 
 

@@ -46,7 +46,7 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from sldstar.data import image_cache  # called through the module: tests time a slowed-down decoder
-from sldstar.evaluation.metrics import detection_metrics, localization_metrics, pose_errors
+from sldstar.evaluation.metrics import detection_metrics, exact_error, localization_metrics, pose_errors
 from sldstar.evaluation.view_coverage import write_view_coverage
 from sldstar.geometry import matrix_to_quat_wxyz, project
 from sldstar.io_utils import array_hash, atomic_path, atomic_write_text, config_hash, zip_problem
@@ -68,13 +68,6 @@ log = logging.getLogger(__name__)
 POSES_HEADER = ("# image_name success rot_err_deg trans_err_m num_detections num_inliers "
                 "qw qx qy qz tx ty tz  (estimated cam_from_world; NaN on failure)")
 COLMAP_DIR = "poses_colmap"  # the estimated poses as a COLMAP text model
-
-
-def exact_error(value: float) -> str:
-    """A pose error as ``poses.txt`` writes it: the shortest text that reads back as the same float, so that
-    re-thresholding the file (src/compare.py) gives metrics.json's recalls; 4 decimals would put an error of
-    0.01996 m at 0.0200, outside 2 cm."""
-    return repr(float(value))
 
 
 def resolve_device(device: str) -> str:
