@@ -51,14 +51,17 @@ def test_the_model_group_gives_one_head_per_part():
     assert compose_config("train", ["architecture=sldstar_shared", "ensemble=20x3"]).model.num_heads == 3
 
 
-def test_cpu_reference_trains_its_two_parts_as_heads_of_one_backbone():
-    """experiment=cpu_reference: 150 x 2 as two heads for 28 epochs; `architecture=` still picks any network
-    (sldstar: the two independent networks of the recipe before; sld_public: the ablation's other row)."""
+def test_cpu_reference_trains_all_its_landmarks_as_one_head_of_the_shared_backbone():
+    """experiment=cpu_reference: 300 x 1 as one head for 36 epochs; the recipe before (two heads of 150) is one
+    override away, and `architecture=` still picks any network (sldstar: the two independent networks of the
+    recipe before that; sld_public: the ablation's other row)."""
     ref = compose_config("train", ["experiment=cpu_reference"])
-    assert (ref.model.architecture, ref.model.num_heads, ref.ensemble.name) == ("sldstar_shared", 2, "150x2")
-    assert (ref.trainer.max_epochs, ref.optim.lr_step_epochs, ref.backbone.pretrained) == (28, 18, "imagenet")
+    assert (ref.model.architecture, ref.model.num_heads, ref.ensemble.name) == ("sldstar_shared", 1, "300x1")
+    assert (ref.trainer.max_epochs, ref.optim.lr_step_epochs, ref.backbone.pretrained) == (36, 23, "imagenet")
+    two_heads = compose_config("train", ["experiment=cpu_reference", "ensemble=150x2"])
+    assert (two_heads.model.architecture, two_heads.model.num_heads) == ("sldstar_shared", 2)
     for architecture in ("sldstar", "sld_public"):
-        cfg = compose_config("train", ["experiment=cpu_reference", f"architecture={architecture}"])
+        cfg = compose_config("train", ["experiment=cpu_reference", f"architecture={architecture}", "ensemble=150x2"])
         assert cfg.model.architecture == architecture and "num_heads" not in cfg.model
 
 
