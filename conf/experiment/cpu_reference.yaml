@@ -19,7 +19,7 @@ optim:
   lr_step_epochs: 23         # halve once late in the CPU budget, after 0.65 of it (official: every 40 of 200)
 trainer:
   max_epochs: 36
-  # per job, a guard against a stalled machine, not a budget: 36 epochs take about 23 min here, more while anything
+  # per job, a guard against a stalled machine, not a budget: 36 epochs take about 25 min here, more while anything
   # else shares the cores. Not in the ensemble key; done.json records a member it stopped, and a rerun with a larger
   # guard trains it on.
   max_time: "00:04:00:00"
