@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import warnings
 
 import numpy as np
 import pytest
@@ -25,7 +26,9 @@ def room_points():
 @pytest.mark.parametrize("num_landmarks,num_parts", [(203, 8), (200, 8), (203, 1), (12, 12)])
 def test_every_criterion_gives_a_disjoint_balanced_cover(room_points, criterion, num_landmarks, num_parts):
     xyz = room_points[:num_landmarks]
-    parts = partition_landmarks(xyz, num_parts, criterion, seed=1)
+    with warnings.catch_warnings():  # one part under another criterion warns (test below); the cover holds anyway
+        warnings.simplefilter("ignore", UserWarning)
+        parts = partition_landmarks(xyz, num_parts, criterion, seed=1)
     assert len(parts) == num_parts
     allids = np.concatenate(parts)
     np.testing.assert_array_equal(np.sort(allids), np.arange(num_landmarks))  # disjoint and covering
@@ -44,6 +47,17 @@ def test_default_is_the_official_contiguous_blocks(room_points):
     uneven = partition_landmarks(room_points[:10], 3, "default")
     assert [p.tolist() for p in uneven] == [[0, 1, 2, 3], [4, 5, 6], [7, 8, 9]]
     np.testing.assert_array_equal(part_sizes(10, 3), [4, 3, 3])
+
+
+@pytest.mark.parametrize("criterion", ["random", "kmeans", "fps"])
+def test_a_criterion_with_one_part_warns_that_it_splits_nothing(room_points, criterion):
+    with pytest.warns(UserWarning, match=f"criterion '{criterion}' has nothing to split.*ensemble=150x2"):
+        (part,) = partition_landmarks(room_points, 1, criterion, seed=0)
+    np.testing.assert_array_equal(part, np.arange(len(room_points)))
+    with warnings.catch_warnings():  # the default with one part, and any criterion with two, are meant
+        warnings.simplefilter("error")
+        partition_landmarks(room_points, 1, "default")
+        partition_landmarks(room_points, 2, criterion, seed=0)
 
 
 @pytest.mark.parametrize("criterion", ["random", "kmeans", "fps"])

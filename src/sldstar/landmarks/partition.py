@@ -25,6 +25,8 @@ their smallest id, so part 0 always holds landmark 0. Results are deterministic 
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 from scipy import sparse
 from scipy.optimize import linprog
@@ -66,6 +68,11 @@ def partition_landmarks(xyz_N3, num_parts: int, criterion: str, seed: int = 0) -
         raise PartitionError(f"num_parts must be an integer in [1, {len(points)}] (the number of landmarks), "
                              f"got {num_parts!r}")
     num_parts = int(num_parts)
+    if num_parts == 1 and criterion != "default":
+        # e.g. `ablation=partition` on a one-network ensemble: its four runs would train the same network
+        warnings.warn(f"partition criterion {criterion!r} has nothing to split into one part: every criterion gives "
+                      "all landmarks to the one member (compare criteria with two or more parts, e.g. "
+                      "ensemble=150x2)", UserWarning, stacklevel=2)
     rng = np.random.default_rng(seed)
     sizes = part_sizes(len(points), num_parts)
 
