@@ -222,6 +222,26 @@ def test_time_guard_is_recorded_and_a_larger_guard_resumes(tiny_prepared, tiny_o
     assert (last["epoch"], last["global_step"]) == (5, 12)
 
 
+def test_validating_every_other_epoch_still_saves_every_epoch_to_resume_from(tiny_prepared, tiny_overrides, tmp_path,
+                                                                              monkeypatch):
+    """trainer.check_val_every_n_epoch=2: best.ckpt is the best validated epoch, last.ckpt still the newest epoch
+    (Lightning would save it only after a validation, so a resume would repeat the epoch after it)."""
+    import torch
+
+    from sldstar.pipelines.members import ensemble_dir
+    from sldstar.pipelines.train import run
+
+    monkeypatch.chdir(tmp_path)
+    cfg = tiny_training(tiny_overrides, tmp_path / "models", "ensemble=20x1", "trainer.max_epochs=3",
+                        "trainer.check_val_every_n_epoch=2")
+    run(cfg)
+    member = ensemble_dir(cfg, tiny_prepared) / "member_0"
+    last = torch.load(member / "last.ckpt", map_location="cpu", weights_only=False)
+    best = torch.load(member / "best.ckpt", map_location="cpu", weights_only=False)
+    assert last["epoch"] == 2  # the third epoch, not validated
+    assert best["epoch"] == 1  # the only validated one (the second)
+
+
 def test_ema_decay_keeps_the_moving_average_and_null_leaves_the_key_as_before(tiny_prepared, tiny_overrides,
                                                                              tmp_path, monkeypatch):
     """optim.ema_decay: best.ckpt holds the moving average of the weights (the trained ones beside it), which the

@@ -97,8 +97,10 @@ def fit_member(cfg: DictConfig, prepared: PreparedScene, visibility: np.ndarray,
                                  enable_version_counter=False)
     # A second checkpoint of the newest epoch to resume from. Not save_last=True: Lightning writes that one only
     # in the epochs that improve the monitored metric, so a resume would repeat every epoch since the best one.
+    # Saved at every epoch's end even when validation runs less often (trainer.check_val_every_n_epoch > 1, where
+    # Lightning would otherwise save it only after a validation).
     latest = ModelCheckpoint(dirpath=member_dir, filename="last", save_top_k=1, every_n_epochs=1,
-                             enable_version_counter=False)
+                             save_on_train_epoch_end=True, enable_version_counter=False)
     group = member_dir.parent.name  # the ensemble folder
     logger = make_logger(cfg, run_dir, group=group, name=f"{group}-m{member}")
     callbacks = [checkpoint, latest]
