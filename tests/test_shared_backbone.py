@@ -52,12 +52,15 @@ def test_the_model_group_gives_one_head_per_part():
 
 
 def test_cpu_reference_trains_all_its_landmarks_as_one_head_of_the_shared_backbone():
-    """experiment=cpu_reference: 300 x 1 as one head for 36 epochs; the recipe before (two heads of 150) is one
-    override away, and `architecture=` still picks any network (sldstar: the two independent networks of the
+    """experiment=cpu_reference: 600 x 1 as one head for 34 epochs, validated every other epoch; the recipes before
+    (one head of 300, two heads of 150) are overrides away, and `architecture=` still picks any network (sldstar: the two independent networks of the
     recipe before that; sld_public: the ablation's other row)."""
     ref = compose_config("train", ["experiment=cpu_reference"])
-    assert (ref.model.architecture, ref.model.num_heads, ref.ensemble.name) == ("sldstar_shared", 1, "300x1")
-    assert (ref.trainer.max_epochs, ref.optim.lr_step_epochs, ref.backbone.pretrained) == (36, 23, "imagenet")
+    assert (ref.model.architecture, ref.model.num_heads, ref.ensemble.name) == ("sldstar_shared", 1, "600x1")
+    assert (ref.trainer.max_epochs, ref.optim.lr_step_epochs, ref.backbone.pretrained) == (34, 22, "imagenet")
+    assert ref.trainer.check_val_every_n_epoch == 2
+    one_head_300 = compose_config("train", ["experiment=cpu_reference", "ensemble=300x1"])
+    assert (one_head_300.ensemble.landmarks_per_member, one_head_300.model.num_heads) == (300, 1)
     two_heads = compose_config("train", ["experiment=cpu_reference", "ensemble=150x2"])
     assert (two_heads.model.architecture, two_heads.model.num_heads) == ("sldstar_shared", 2)
     for architecture in ("sldstar", "sld_public"):
