@@ -24,7 +24,7 @@ trainer:
   max_epochs: 34
   # Validation (16 val images, about 5 s) only every other epoch: the best epoch of every cpu_reference training so
   # far was one of the last 9, so best.ckpt still comes from the even epochs at the end (last.ckpt is saved every
-  # epoch). With the 34 epochs this keeps the job from an empty scene folder inside 30 minutes.
+  # epoch). With the 34 epochs the job from an empty scene folder fits 30 minutes at this host's usual speed.
   check_val_every_n_epoch: 2
   # per job, a guard against a stalled machine, not a budget: 34 epochs take about 25 min here, more while anything
   # else shares the cores. Not in the ensemble key; done.json records a member it stopped, and a rerun with a larger
