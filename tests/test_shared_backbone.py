@@ -53,8 +53,8 @@ def test_the_model_group_gives_one_head_per_part():
 
 def test_cpu_reference_trains_all_its_landmarks_as_one_head_of_the_shared_backbone():
     """experiment=cpu_reference: 600 x 1 as one head for 34 epochs, validated every other epoch; the recipes before
-    (one head of 300, two heads of 150) are overrides away, and `architecture=` still picks any network (sldstar: the two independent networks of the
-    recipe before that; sld_public: the ablation's other row)."""
+    (one head of 300, two heads of 150) are overrides away, and `architecture=` still picks any network (sldstar:
+    the two independent networks of the recipe before those; sld_public: the ablation's other row)."""
     ref = compose_config("train", ["experiment=cpu_reference"])
     assert (ref.model.architecture, ref.model.num_heads, ref.ensemble.name) == ("sldstar_shared", 1, "600x1")
     assert (ref.trainer.max_epochs, ref.optim.lr_step_epochs, ref.backbone.pretrained) == (34, 22, "imagenet")

@@ -3,11 +3,9 @@
 # ImageNet-initialised EfficientNet-Lite0 with the cheaper stride surgery, the focal loss, 1-cell heatmaps, quadratic
 # sub-pixel peaks), 600 landmarks as one head on the backbone (model=sldstar_shared, ensemble=600x1), trained for
 # 34 epochs with the learning rate halved after 22 and validated every other epoch: about 25 minutes on 2 cores.
-# Each value was chosen on the val sessions (docs/cpu_training.md). The recipes before: 300 landmarks as one head,
-# `ensemble=300x1 trainer.max_epochs=36 optim.lr_step_epochs=23 trainer.check_val_every_n_epoch=1`; two heads of 150,
-# `ensemble=150x2 trainer.max_epochs=28 optim.lr_step_epochs=18 trainer.check_val_every_n_epoch=1`; the paper's two
-# independent networks in the same 2-core time: `architecture=sldstar ensemble=150x2 trainer.max_epochs=16
-# optim.lr_step_epochs=10 trainer.check_val_every_n_epoch=1`.
+# Each value was chosen on the val sessions; the overrides that give the recipes before are in docs/cpu_training.md
+# (one head of 300 and two heads of 150 at its top; two independent networks in "The recipe before: two independent
+# networks").
 defaults:
   - quickstart
   # one backbone for all parts: 1.7-1.8x less time a step than two networks (two heads against two networks, val of
