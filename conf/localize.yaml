@@ -21,6 +21,7 @@ solver:                 # the keys of conf/solver/prosac.yaml (tests/test_evalua
   detection_threshold: ???
   detection_method: ???
   window: ???
+  refine_scales: ???
   method: ???
   weight_exponent: ???
   ransac_threshold_px: ???

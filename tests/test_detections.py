@@ -7,10 +7,13 @@ import pytest
 import torch
 
 from sldstar.localization.detections import (
+    DetectionConfig,
     DetectionInputError,
     Detections,
     detection_weights,
     extract_detections,
+    refine_across_scales,
+    scaled_input_size,
 )
 
 H, W = 44, 80  # 640x352 input at stride 8
@@ -220,3 +223,36 @@ def test_square_window_is_the_public_sld_rule():
     # in the interior both rules agree; near a border the square one narrows both axes
     torch.testing.assert_close(det.uv[0, 0], per_axis.uv[0, 0])
     assert not torch.allclose(det.uv[0, 3], per_axis.uv[0, 3])
+
+
+def test_refinement_averages_the_scales_near_the_native_detection_with_their_peaks():
+    # landmark 0: native at (10, 10) peak 1, the other scale at (12, 10) peak 0.5: their peak-weighted mean
+    # landmark 1: the other scale's detection is 6 px away (another peak): ignored
+    # landmark 2: the native input does not detect it: its native position stays, whatever the other scale says
+    uv = np.array([[[[10.0, 10.0], [50.0, 20.0], [30.0, 30.0]]],
+                   [[[12.0, 10.0], [56.0, 20.0], [31.0, 30.0]]]])
+    peak = np.array([[[1.0, 0.8, 0.2]], [[0.5, 0.9, 0.9]]])
+    detected = np.array([[[True, True, False]], [[True, True, True]]])
+    out = refine_across_scales(uv, peak, detected)
+    np.testing.assert_allclose(out[0, 0], [(10 * 1.0 + 12 * 0.5) / 1.5, 10.0])
+    np.testing.assert_allclose(out[0, 1], [50.0, 20.0])
+    np.testing.assert_allclose(out[0, 2], [30.0, 30.0])
+    # a scale that does not detect the landmark does not refine it, however close its peak
+    undetected = detected.copy()
+    undetected[1, 0, 0] = False
+    np.testing.assert_allclose(refine_across_scales(uv, peak, undetected)[0, 0], [10.0, 10.0])
+    # one scale alone is the native detection
+    np.testing.assert_array_equal(refine_across_scales(uv[:1], peak[:1], detected[:1]), uv[0])
+    with pytest.raises(DetectionInputError, match="refine_across_scales"):
+        refine_across_scales(uv[..., 0], peak, detected)
+
+
+def test_scaled_input_sizes_are_multiples_of_the_stride_and_refine_scales_are_checked():
+    assert scaled_input_size((640, 352), 1.25, 8) == (800, 440)
+    assert scaled_input_size((640, 352), 1.5, 8) == (960, 528)
+    assert scaled_input_size((96, 64), 0.01, 8) == (8, 8)
+    assert DetectionConfig(refine_scales=[1.25, 1.5]).refine_scales == (1.25, 1.5)
+    DetectionConfig(refine_scales=[]).validate()
+    for bad in ([0.0], [-1.0], ["1.5"], [float("nan")], 1.5):
+        with pytest.raises(DetectionInputError, match="solver.refine_scales"):
+            DetectionConfig(refine_scales=bad).validate()

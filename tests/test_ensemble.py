@@ -44,3 +44,28 @@ def test_members_must_be_disjoint_and_compatible():
         Ensemble([a, b])
     with pytest.raises(ValueError, match="unknown inference mode"):
         Ensemble([a]).heatmaps(torch.rand(1, 3, 64, 96), "parallel")
+
+
+def test_detections_at_other_sizes_refine_positions_only():
+    """detect_at_sizes: the native input alone gives detect()'s detections; with other sizes the detected flags and
+    peaks stay the native ones, each position moves only within the refinement radius, and the exported runtimes
+    (one fixed input size) refuse them."""
+    from sldstar.localization.detections import REFINE_RADIUS_PX
+
+    ens = Ensemble(_members(2))
+    assert ens.input_sizes() == [(96, 64)] and ens.input_sizes([1.5]) == [(96, 64), (144, 96)]
+    torch.manual_seed(1)
+    x = torch.rand(1, 3, 64, 96)
+    native, t_network, t_detection = ens.detect_at_sizes([x], threshold=-1.0)
+    plain = ens.detect(x, threshold=-1.0)
+    np.testing.assert_array_equal(native.uv, plain.uv)
+    assert t_network > 0 and t_detection > 0
+    big = torch.nn.functional.interpolate(x, size=(96, 144), mode="bilinear", align_corners=False)
+    refined, _, _ = ens.detect_at_sizes([x, big], threshold=-1.0)
+    np.testing.assert_array_equal(refined.detected, plain.detected)
+    np.testing.assert_array_equal(refined.peak, plain.peak)
+    moved = np.linalg.norm(refined.uv - plain.uv, axis=-1)
+    assert moved.max() <= REFINE_RADIUS_PX + 1e-4 and moved.max() > 0
+    ens.runtime = "onnxruntime"
+    with pytest.raises(ValueError, match="refine_scales"):
+        ens.detect_at_sizes([x, big])

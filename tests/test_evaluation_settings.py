@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from conftest import compose_config
 from omegaconf import OmegaConf
+from PIL import Image
 
 from sldstar.localization.detections import DetectionConfig
 from sldstar.localization.settings import (
@@ -18,6 +19,7 @@ from sldstar.localization.settings import (
     solver_group_keys,
 )
 from sldstar.localization.solver import SolverConfig
+from sldstar.scene.indoor6 import Indoor6Scene
 from sldstar.pipelines.localize import requested_settings
 
 # what two evaluations of the same detections may differ in: how long they took and what the process held
@@ -143,7 +145,8 @@ def test_localizer_from_run_uses_the_run_settings(trained):
 
     cfg, _, run_dir = trained
     loc = Localizer.from_run(run_dir)
-    assert loc.detection == {"threshold": 0.0, "window": cfg.solver.window, "method": cfg.solver.detection_method}
+    assert loc.detection == {"threshold": 0.0, "window": cfg.solver.window, "method": cfg.solver.detection_method,
+                             "refine_scales": ()}
     assert loc.solver == EvaluationSettings.from_train_config(cfg).solver
     assert loc.solver.ransac_threshold_px == cfg.solver.ransac_threshold_px != SolverConfig().ransac_threshold_px
     changed = Localizer.from_run(run_dir, window=3, solver={"weight_exponent": 1.0})
@@ -152,6 +155,35 @@ def test_localizer_from_run_uses_the_run_settings(trained):
     assert changed.solver.ransac_threshold_px == cfg.solver.ransac_threshold_px
     # without a run: the detection settings its members were validated with (their checkpoints)
     assert Localizer(loc.ensemble).detection == loc.detection
+
+
+def test_refine_scales_move_positions_not_detections_and_key_their_own_cache(trained, tmp_path):
+    """solver.refine_scales: the run's detections (the same landmarks in every image, the native input decides),
+    other positions, a cache of their own, recorded in evaluation.json; the Localizer takes the key too."""
+    from sldstar.localization.localizer import Localizer
+    from sldstar.pipelines.localize import evaluate_ensemble
+
+    cfg, _, run_dir = trained
+    written = json.loads((run_dir / "metrics.json").read_text())
+    m = evaluate_ensemble(run_dir, {"solver": {"refine_scales": [1.5]}}, out_dir=tmp_path, progress=False)
+    assert not m["predictions_cached"]  # another key than the run's detections
+    assert json.loads((tmp_path / "evaluation.json").read_text())["solver"]["refine_scales"] == [1.5]
+    assert resolve_settings(tmp_path).detection.refine_scales == (1.5,)
+    assert m["num_detections"] == written["num_detections"]
+    assert m["median_pixel_err_visible_px"] != written["median_pixel_err_visible_px"]
+    again = evaluate_ensemble(tmp_path, out_dir=tmp_path / "again", progress=False)
+    assert again["predictions_cached"] and again["recall_5cm_5deg"] == m["recall_5cm_5deg"]
+
+    scene = Indoor6Scene(cfg.scene.root, cfg.scene.name)
+    plain, refining = Localizer.from_run(run_dir), Localizer.from_run(run_dir, refine_scales=[1.5])
+    moved = []
+    for j in scene.split_indices("test"):
+        frame = scene.frames[j]
+        image = np.asarray(Image.open(scene.image_path(frame.name)).convert("RGB"))
+        native, refined = plain.localize(image, frame.K), refining.localize(image, frame.K)
+        np.testing.assert_array_equal(refined.landmark_ids, native.landmark_ids)
+        moved.append(not np.array_equal(refined.uv, native.uv))
+    assert any(moved)
 
 
 def test_time_per_image_includes_decoding(trained, tmp_path, monkeypatch):

@@ -4,6 +4,10 @@
 detection_threshold: 0.3
 detection_method: window     # window: weighted mean in a window x window patch at the peak (paper); global_centroid: official
 window: 17                   # heatmap cells
+# input scales whose detections refine each detection's position (the native input decides what is detected):
+# [] = the native input only (paper); [1.25, 1.5] runs the networks 4.8 times as long per query image
+# (sldstar.localization.detections, "Refinement across input scales")
+refine_scales: []
 method: prosac               # prosac | poselib (optional package) | official
 weight_exponent: 2.0         # e in w = v^e; 0 = unweighted (paper Table 3)
 ransac_threshold_px: 4.0     # inlier threshold, pixels of the network input image

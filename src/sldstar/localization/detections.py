@@ -25,10 +25,18 @@ Four sub-pixel methods (docs/official_code.md §8):
   into a point between them: the official bug this mode reproduces on purpose.
 
 Everything is vectorised over the batch B and the landmarks L and runs on the device of the heatmaps.
+
+Refinement across input scales (``solver.refine_scales``, not in the paper): the networks also run on the image
+stretched by each factor given (e.g. 1.25 and 1.5: 800 x 440 and 960 x 528 for a 640 x 352 input), where an 8 px
+cell is 6.4 and 5.3 native pixels. The native input alone decides which landmarks are detected and their peaks
+(so the detection threshold keeps the meaning it was validated with); each detected landmark's position becomes the
+peak-weighted mean of its positions at the scales whose detection lies within REFINE_RADIUS_PX of the native one
+(:func:`refine_across_scales`). Measured in docs/cpu_training.md ("Refinement across input scales").
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,6 +47,10 @@ WINDOW_METHODS = ("window", "square_window")
 
 # Official 3dv24 centroid denominator guard (``inference.py`` ``inference``); kept only in the compat method.
 _OFFICIAL_CENTROID_EPS = 1e-4
+
+#: How far (native network-input pixels) a detection at another input scale may lie from the native detection and
+#: still refine it: half a cell at stride 8, so that another scale's peak on something else never moves a landmark.
+REFINE_RADIUS_PX = 4.0
 
 
 class DetectionInputError(ValueError):
@@ -55,11 +67,18 @@ class DetectionConfig:
             threshold on the zeroed and squared map, see the module docstring).
         window: side of the sub-pixel window in heatmap cells (odd; the window methods only).
         method: one of DETECTION_METHODS.
+        refine_scales: input scales (factors of the network input size, > 0) whose detections refine the native
+            ones' positions (module docstring); () = the native input only, as in the paper.
     """
 
     threshold: float = 0.3
     window: int = 17
     method: str = "window"
+    refine_scales: tuple[float, ...] = ()
+
+    def __post_init__(self):
+        if isinstance(self.refine_scales, Sequence) and not isinstance(self.refine_scales, str):
+            self.refine_scales = tuple(self.refine_scales)  # a YAML / JSON list compares equal to its tuple
 
     def validate(self) -> None:
         """Raise DetectionInputError naming the first setting that is out of range."""
@@ -72,6 +91,43 @@ class DetectionConfig:
                                               or self.window % 2 == 0):
             raise DetectionInputError(f"solver.window must be an odd positive integer (heatmap cells), "
                                       f"got {self.window}")
+        scales = self.refine_scales
+        if not isinstance(scales, (list, tuple)) or not all(
+                isinstance(f, (int, float)) and not isinstance(f, bool) and np.isfinite(f) and f > 0 for f in scales):
+            raise DetectionInputError(f"solver.refine_scales must be a list of input scales > 0 (e.g. [1.25, 1.5]; "
+                                      f"[] for the native input only), got {scales!r}")
+
+
+def scaled_input_size(image_size: tuple[int, int], scale: float, output_stride: int) -> tuple[int, int]:
+    """(W, H) of the network input at ``scale`` times ``image_size`` (W, H), each rounded to a multiple of the
+    output stride (at least one cell)."""
+    return tuple(max(output_stride, int(round(side * scale / output_stride)) * output_stride) for side in image_size)
+
+
+def refine_across_scales(uv_SBN2: np.ndarray, peak_SBN: np.ndarray, detected_SBN: np.ndarray,
+                         radius_px: float = REFINE_RADIUS_PX) -> np.ndarray:
+    """Positions of the native detections refined by the other input scales' (module docstring).
+
+    Args:
+        uv_SBN2: (S, B, N, 2) positions at each of S input scales, in NATIVE network-input pixels; scale 0 is the
+            native input.
+        peak_SBN: (S, B, N) raw peaks; detected_SBN: (S, B, N) bool.
+        radius_px: a scale refines a landmark only if it detects it within this distance of the native position.
+
+    Returns:
+        (B, N, 2) float64: per landmark the peak-weighted mean of the positions of the scales that detect it within
+        ``radius_px`` of the native detection (the native position where the native input does not detect it).
+    """
+    uv = np.asarray(uv_SBN2, np.float64)
+    peak, detected = np.asarray(peak_SBN, np.float64), np.asarray(detected_SBN, bool)
+    if uv.ndim != 4 or uv.shape[-1] != 2 or peak.shape != uv.shape[:3] or detected.shape != uv.shape[:3]:
+        raise DetectionInputError(f"refine_across_scales needs uv (S, B, N, 2), peak and detected (S, B, N); got "
+                                  f"{uv.shape}, {peak.shape}, {detected.shape}")
+    near = detected & detected[:1] & (np.linalg.norm(uv - uv[:1], axis=-1) <= radius_px)
+    weights = np.where(near, np.clip(peak, 0.0, None), 0.0)
+    total = weights.sum(0)
+    refined = (weights[..., None] * uv).sum(0) / np.where(total > 0, total, 1.0)[..., None]
+    return np.where((total > 0)[..., None], refined, uv[0])
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import json
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,7 +24,8 @@ import numpy as np
 import torch
 
 from sldstar.localization import runtime as runtimes
-from sldstar.localization.detections import DetectionConfig, extract_detections
+from sldstar.localization.detections import (DetectionConfig, extract_detections, refine_across_scales,
+                                             scaled_input_size)
 from sldstar.models.lightning_module import load_detector
 
 INFERENCE_MODES = ("sequential", "batched")
@@ -148,6 +150,44 @@ class Ensemble:
                method: str = DetectionConfig.method) -> EnsembleDetections:
         """Detections of every landmark of every member, merged in global-id order of the members' parts."""
         return self.detect_heatmaps(self.heatmaps(images_B3HW, mode), threshold, window, method)
+
+    def input_sizes(self, refine_scales=()) -> list[tuple[int, int]]:
+        """(W, H) of each network input of an image: the native size, then one per refinement scale
+        (sldstar.localization.detections, "Refinement across input scales")."""
+        return [tuple(self.image_size)] + [scaled_input_size(self.image_size, s, self.output_stride)
+                                           for s in refine_scales]
+
+    @torch.no_grad()
+    def detect_at_sizes(self, inputs: list[torch.Tensor], mode: str = "sequential",
+                        threshold: float = DetectionConfig.threshold, window: int = DetectionConfig.window,
+                        method: str = DetectionConfig.method) -> tuple[EnsembleDetections, float, float]:
+        """Detections of one batch given at the sizes of :meth:`input_sizes` (``inputs[0]`` native): the native
+        detections with their positions refined by the other sizes (``refine_across_scales``). Returns them and the
+        seconds spent in the networks and in the detection."""
+        if len(inputs) > 1 and self.runtime != "torch":
+            raise ValueError(f"solver.refine_scales runs the networks at other input sizes, but runtime="
+                             f"{self.runtime} exported them at {tuple(self.image_size)} only; use runtime=torch or "
+                             "solver.refine_scales=[]")
+        sync = torch.cuda.synchronize if self.device.type == "cuda" else (lambda: None)
+        found, t_network, t_detection = [], 0.0, 0.0
+        for x in inputs:
+            sync()
+            t0 = time.perf_counter()
+            heat = self.heatmaps(x, mode)
+            sync()
+            t1 = time.perf_counter()
+            det = self.detect_heatmaps(heat, threshold, window, method)
+            if found:  # back to native network-input pixels
+                det.uv = det.uv * (np.array(self.image_size) / np.array([x.shape[-1], x.shape[-2]]))
+            found.append(det)
+            t_network, t_detection = t_network + t1 - t0, t_detection + time.perf_counter() - t1
+        native = found[0]
+        if len(found) > 1:
+            t0 = time.perf_counter()
+            native.uv = refine_across_scales(np.stack([d.uv for d in found]), np.stack([d.peak for d in found]),
+                                             np.stack([d.detected for d in found])).astype(native.uv.dtype)
+            t_detection += time.perf_counter() - t0
+        return native, t_network, t_detection
 
     def detect_heatmaps(self, heatmaps: list[torch.Tensor], threshold: float = DetectionConfig.threshold,
                         window: int = DetectionConfig.window,

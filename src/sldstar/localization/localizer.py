@@ -102,7 +102,8 @@ class Localizer:
     """
 
     def __init__(self, ensemble: Ensemble, solver: SolverConfig | None = None, detection_threshold: float | None = None,
-                 window: int | None = None, detection_method: str | None = None, inference: str = "sequential"):
+                 window: int | None = None, detection_method: str | None = None, inference: str = "sequential",
+                 refine_scales=None):
         self.ensemble = ensemble
         self.solver = solver or SolverConfig()
         self.solver.validate()
@@ -110,9 +111,11 @@ class Localizer:
         detection = DetectionConfig(
             threshold=base.threshold if detection_threshold is None else detection_threshold,
             window=base.window if window is None else window,
-            method=base.method if detection_method is None else detection_method)
+            method=base.method if detection_method is None else detection_method,
+            refine_scales=tuple(base.refine_scales if refine_scales is None else refine_scales))
         detection.validate()
-        self.detection = {"threshold": detection.threshold, "window": detection.window, "method": detection.method}
+        self.detection = {"threshold": detection.threshold, "window": detection.window, "method": detection.method,
+                          "refine_scales": detection.refine_scales}
         self.inference = inference
 
     @classmethod
@@ -122,12 +125,12 @@ class Localizer:
         (sldstar.localization.settings), on the landmark points it was evaluated with (``landmarks``: the SfM
         points, or re-triangulated ones, computed from the scene's train images if no evaluation wrote them yet).
         ``overrides`` replace single settings: ``detection_threshold``,
-        ``window``, ``detection_method``, ``inference``, and ``solver`` (a SolverConfig replaces the run's
+        ``window``, ``detection_method``, ``refine_scales``, ``inference``, and ``solver`` (a SolverConfig replaces the run's
         solver, a dict of SolverConfig fields changes those fields only). ``runtime`` / ``precision``: who
         runs the networks (torch | onnxruntime | openvino; float32 | bfloat16 | int8, sldstar.localization.runtime);
         an exported runtime exports each member once, on first use."""
         unknown = sorted(set(overrides) - {"solver", "detection_threshold", "window", "detection_method",
-                                           "inference"})
+                                           "refine_scales", "inference"})
         if unknown:
             raise TypeError(f"Localizer.from_run got unknown setting(s) {unknown}")
         solver = overrides.pop("solver", None)
@@ -135,7 +138,8 @@ class Localizer:
         settings = resolve_settings(run_dir, changes)
         kwargs = {"solver": solver if isinstance(solver, SolverConfig) else settings.solver,
                   "detection_threshold": settings.detection.threshold, "window": settings.detection.window,
-                  "detection_method": settings.detection.method, "inference": settings.inference, **overrides}
+                  "detection_method": settings.detection.method, "refine_scales": settings.detection.refine_scales,
+                  "inference": settings.inference, **overrides}
         ensemble_dir = find_ensemble_dir(run_dir)
         ensemble = Ensemble.from_dir(ensemble_dir, device, runtime, precision)
         if settings.landmarks != "sfm":
@@ -158,16 +162,17 @@ class Localizer:
                              "one; pass an image of at least that size")
         return image
 
-    def _network_input(self, image_HW3: np.ndarray, K: np.ndarray):
-        """Stretch to the training input size (PIL bilinear, as in training) and scale K per axis."""
+    def _network_inputs(self, image_HW3: np.ndarray, K: np.ndarray):
+        """Stretch to the training input size (PIL bilinear, as in training) and to each refinement scale's
+        (``Ensemble.input_sizes``); K scaled per axis to the first."""
         height, width = image_HW3.shape[:2]
-        size = tuple(self.ensemble.image_size)
         img = Image.fromarray(np.asarray(image_HW3, dtype=np.uint8))
-        if img.size != size:
-            img = img.resize(size, resample=Image.BILINEAR)
-        sx, sy = size[0] / width, size[1] / height
-        x = torch.from_numpy(np.asarray(img)).permute(2, 0, 1)[None].float().div(255.0)
-        return x, scale_intrinsics(K, sx, sy), (sx, sy)
+        inputs = []
+        for size in self.ensemble.input_sizes(self.detection["refine_scales"]):
+            resized = img if img.size == size else img.resize(size, resample=Image.BILINEAR)
+            inputs.append(torch.from_numpy(np.asarray(resized)).permute(2, 0, 1)[None].float().div(255.0))
+        sx, sy = self.ensemble.image_size[0] / width, self.ensemble.image_size[1] / height
+        return inputs, scale_intrinsics(K, sx, sy), (sx, sy)
 
     def localize(self, image_HW3: np.ndarray, K: np.ndarray) -> LocalizationResult:
         """Localize an RGB image with intrinsics K (3, 3) in its own pixels.
@@ -178,12 +183,10 @@ class Localizer:
         Anything else raises ValueError saying what was passed and what is expected."""
         image_HW3 = self.check_image(image_HW3)
         K = check_intrinsics(K, image_HW3.shape[1], image_HW3.shape[0])
-        x, K_net, (sx, sy) = self._network_input(image_HW3, K)
-        t0 = time.perf_counter()
-        heat = self.ensemble.heatmaps(x, self.inference)
-        t1 = time.perf_counter()
+        inputs, K_net, (sx, sy) = self._network_inputs(image_HW3, K)
         d = self.detection
-        det = self.ensemble.detect_heatmaps(heat, d["threshold"], d["window"], d["method"])
+        det, t_network, t_detection = self.ensemble.detect_at_sizes(inputs, self.inference, d["threshold"],
+                                                                    d["window"], d["method"])
         t2 = time.perf_counter()
         mask = det.detected[0]
         uv_net = det.uv[0][mask].astype(np.float64)
@@ -193,7 +196,7 @@ class Localizer:
         uv = uv_net / np.array([sx, sy])
         return LocalizationResult(res.success, res.R, res.t, uv, det.landmark_ids[mask],
                                   self.ensemble.landmarks_xyz[mask], weights, res.inliers,
-                                  res.reason, {"network": t1 - t0, "detection": t2 - t1, "solver": t3 - t2})
+                                  res.reason, {"network": t_network, "detection": t_detection, "solver": t3 - t2})
 
     def draw(self, image_HW3: np.ndarray, K: np.ndarray, result: LocalizationResult, out_path: str | Path,
              R_gt: np.ndarray | None = None, t_gt: np.ndarray | None = None) -> Path:

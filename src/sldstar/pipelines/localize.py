@@ -122,6 +122,20 @@ def predictions_cache(ensemble, ensemble_dir: Path, scene, frame_ids: np.ndarray
     return ensemble_dir / "predictions" / f"{config_hash(key)}.npz"
 
 
+def detection_settings(settings: EvaluationSettings, refine: bool = True) -> dict:
+    """The solver group's detection keys, the key of the predictions cache. ``refine_scales`` is left out where it
+    is empty (so caches written before the key stay valid) and for ``refine=False``: the re-triangulation detects
+    at the native input only, as measured (docs/cpu_training.md, "Refinement across input scales"), and at a
+    fifth of the network time on the train images."""
+    group = settings.solver_group()
+    detection = {k: group[k] for k in DETECTION_KEYS}
+    if not refine or not detection["refine_scales"]:
+        del detection["refine_scales"]
+    else:
+        detection["refine_scales"] = [float(f) for f in detection["refine_scales"]]
+    return detection
+
+
 def ensemble_scene(ensemble_dir: Path):
     """The scene an ensemble was trained on and its image downsampling, as its ``ensemble.json`` records them."""
     entry = json.loads((Path(ensemble_dir) / "ensemble.json").read_text())["scene"]
@@ -137,7 +151,7 @@ def landmark_positions(ensemble, ensemble_dir: Path, scene, settings: Evaluation
     constants), so that only the first evaluation runs the networks on the train images."""
     if settings.landmarks == "sfm":
         return ensemble.landmarks_xyz
-    detection = {k: settings.solver_group()[k] for k in DETECTION_KEYS}
+    detection = detection_settings(settings, refine=False)
     frame_ids = scene.split_indices(RETRIANGULATION_SPLIT)
     detections = predictions_cache(ensemble, ensemble_dir, scene, frame_ids, detection, downsample)
     key = {"detections": detections.stem, "gate_px": retriangulation.GATE_PX,
@@ -212,7 +226,7 @@ def _run_networks(ensemble, scene, frame_ids: np.ndarray, detection: dict, infer
     out = {"peak": np.zeros((n, N), np.float32), "uv": np.zeros((n, N, 2), np.float32),
            "detected": np.zeros((n, N), bool), "K": np.zeros((n, 3, 3)), "time_decode": np.zeros(n),
            "time_network": np.zeros(n), "time_detection": np.zeros(n)}
-    sync = torch.cuda.synchronize if ensemble.device.type == "cuda" else (lambda: None)
+    sizes = ensemble.input_sizes(detection.get("refine_scales") or ())
     for row, j in enumerate(tqdm(frame_ids, desc="localize: networks", disable=not progress)):
         frame = scene.frames[j]
         K, size = image_cache.training_intrinsics(frame, downsample)
@@ -220,19 +234,15 @@ def _run_networks(ensemble, scene, frame_ids: np.ndarray, detection: dict, infer
             raise ValueError(f"{frame.name}: network input would be {size}, but the ensemble was trained at "
                              f"{tuple(ensemble.image_size)}; use the scene.image_downsample it was trained with")
         t_start = time.perf_counter()  # decoding and resizing count: the official images/s includes them
-        img = image_cache.load_resized_image(scene.image_path(frame.name), (frame.width, frame.height), size)
-        x = torch.from_numpy(img).permute(2, 0, 1)[None].float().div(255.0)
-        sync()
-        t0 = time.perf_counter()
-        heat = ensemble.heatmaps(x, inference)
-        sync()
-        t1 = time.perf_counter()
-        det = ensemble.detect_heatmaps(heat, detection["detection_threshold"], detection["window"],
-                                       detection["detection_method"])
-        t2 = time.perf_counter()
+        inputs = [torch.from_numpy(image_cache.load_resized_image(scene.image_path(frame.name),
+                                                                   (frame.width, frame.height), s))
+                  .permute(2, 0, 1)[None].float().div(255.0) for s in sizes]
+        t_decoded = time.perf_counter()
+        det, t_network, t_detection = ensemble.detect_at_sizes(inputs, inference, detection["detection_threshold"],
+                                                               detection["window"], detection["detection_method"])
         out["peak"][row], out["uv"][row], out["detected"][row] = det.peak[0], det.uv[0], det.detected[0]
-        out["K"][row], out["time_decode"][row] = K, t0 - t_start
-        out["time_network"][row], out["time_detection"][row] = t1 - t0, t2 - t1
+        out["K"][row], out["time_decode"][row] = K, t_decoded - t_start
+        out["time_network"][row], out["time_detection"][row] = t_network, t_detection
     return out
 
 
@@ -253,7 +263,7 @@ def evaluate_ensemble(run_dir, settings: EvaluationSettings | dict | None = None
     if not isinstance(settings, EvaluationSettings):
         settings = resolve_settings(run_dir, settings)
     cfg, split, inference = settings.solver, settings.split, settings.inference
-    detection = {k: settings.solver_group()[k] for k in DETECTION_KEYS}  # the keys of the predictions cache
+    detection = detection_settings(settings)  # the keys of the predictions cache
     scene, downsample = ensemble_scene(ensemble_dir)
     frame_ids = scene.split_indices(split)
     if settings.max_images:
