@@ -19,8 +19,8 @@ from sldstar.localization.settings import (
     solver_group_keys,
 )
 from sldstar.localization.solver import SolverConfig
-from sldstar.scene.indoor6 import Indoor6Scene
 from sldstar.pipelines.localize import requested_settings
+from sldstar.scene.indoor6 import Indoor6Scene
 
 # what two evaluations of the same detections may differ in: how long they took and what the process held
 UNREPEATABLE = ("time_decode_s", "time_network_s", "time_detection_s", "time_solver_s", "time_per_image_s",

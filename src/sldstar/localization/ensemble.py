@@ -24,8 +24,7 @@ import numpy as np
 import torch
 
 from sldstar.localization import runtime as runtimes
-from sldstar.localization.detections import (DetectionConfig, extract_detections, refine_across_scales,
-                                             scaled_input_size)
+from sldstar.localization.detections import DetectionConfig, extract_detections, refine_across_scales, scaled_input_size
 from sldstar.models.lightning_module import load_detector
 
 INFERENCE_MODES = ("sequential", "batched")

@@ -124,8 +124,8 @@ class Localizer:
         """The ensemble of a run, training run or ensemble folder with the settings it was evaluated with
         (sldstar.localization.settings), on the landmark points it was evaluated with (``landmarks``: the SfM
         points, or re-triangulated ones, computed from the scene's train images if no evaluation wrote them yet).
-        ``overrides`` replace single settings: ``detection_threshold``,
-        ``window``, ``detection_method``, ``refine_scales``, ``inference``, and ``solver`` (a SolverConfig replaces the run's
+        ``overrides`` replace single settings: ``detection_threshold``, ``window``, ``detection_method``,
+        ``refine_scales``, ``inference``, and ``solver`` (a SolverConfig replaces the run's
         solver, a dict of SolverConfig fields changes those fields only). ``runtime`` / ``precision``: who
         runs the networks (torch | onnxruntime | openvino; float32 | bfloat16 | int8, sldstar.localization.runtime);
         an exported runtime exports each member once, on first use."""
