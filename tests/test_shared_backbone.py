@@ -9,6 +9,7 @@ import pytest
 import torch
 from conftest import compose_config, train_tiny_ensemble
 
+from sldstar.localization.settings import EvaluationSettings
 from sldstar.models import ModelConfigError, SLDStarShared, build_detector, count_parameters
 
 TINY = {"backbone": "tf_efficientnet_lite0", "stride_mode": "surgery_late", "output_activation": "sigmoid"}
@@ -52,13 +53,19 @@ def test_the_model_group_gives_one_head_per_part():
 
 
 def test_cpu_reference_trains_all_its_landmarks_as_one_head_of_the_shared_backbone():
-    """experiment=cpu_reference: 600 x 1 as one head for 34 epochs, validated every other epoch; the recipes before
+    """experiment=cpu_reference: 600 x 1 as one head for 34 epochs, validated every other epoch, detections refined
+    across input scales; the recipes before
     (one head of 300, two heads of 150) are overrides away, and `architecture=` still picks any network (sldstar:
     the two independent networks of the recipe before those; sld_public: the ablation's other row)."""
     ref = compose_config("train", ["experiment=cpu_reference"])
     assert (ref.model.architecture, ref.model.num_heads, ref.ensemble.name) == ("sldstar_shared", 1, "600x1")
     assert (ref.trainer.max_epochs, ref.optim.lr_step_epochs, ref.backbone.pretrained) == (34, 22, "imagenet")
     assert ref.trainer.check_val_every_n_epoch == 2
+    # its queries are refined on the image stretched by 1.25 and 1.5; the evaluation records it, the solver group
+    # and the quickstart leave it off
+    assert list(ref.solver.refine_scales) == [1.25, 1.5]
+    assert EvaluationSettings.from_train_config(ref).detection.refine_scales == (1.25, 1.5)
+    assert list(compose_config("train", []).solver.refine_scales) == []
     one_head_300 = compose_config("train", ["experiment=cpu_reference", "ensemble=300x1"])
     assert (one_head_300.ensemble.landmarks_per_member, one_head_300.model.num_heads) == (300, 1)
     two_heads = compose_config("train", ["experiment=cpu_reference", "ensemble=150x2"])
