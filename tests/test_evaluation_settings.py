@@ -146,15 +146,16 @@ def test_localizer_from_run_uses_the_run_settings(trained):
     cfg, _, run_dir = trained
     loc = Localizer.from_run(run_dir)
     assert loc.detection == {"threshold": 0.0, "window": cfg.solver.window, "method": cfg.solver.detection_method,
-                             "refine_scales": ()}
+                             "refine_scales": tuple(cfg.solver.refine_scales)}
     assert loc.solver == EvaluationSettings.from_train_config(cfg).solver
     assert loc.solver.ransac_threshold_px == cfg.solver.ransac_threshold_px != SolverConfig().ransac_threshold_px
     changed = Localizer.from_run(run_dir, window=3, solver={"weight_exponent": 1.0})
     assert changed.detection["window"] == 3 and changed.detection["threshold"] == 0.0
     assert changed.solver.weight_exponent == 1.0
     assert changed.solver.ransac_threshold_px == cfg.solver.ransac_threshold_px
-    # without a run: the detection settings its members were validated with (their checkpoints)
-    assert Localizer(loc.ensemble).detection == loc.detection
+    # without a run: the detection settings its members were validated with (their checkpoints), which validate at
+    # the native input only
+    assert Localizer(loc.ensemble).detection == {**loc.detection, "refine_scales": ()}
 
 
 def test_refine_scales_move_positions_not_detections_and_key_their_own_cache(trained, tmp_path):
@@ -164,18 +165,18 @@ def test_refine_scales_move_positions_not_detections_and_key_their_own_cache(tra
     from sldstar.pipelines.localize import evaluate_ensemble
 
     cfg, _, run_dir = trained
-    written = json.loads((run_dir / "metrics.json").read_text())
+    native = evaluate_ensemble(run_dir, {"solver": {"refine_scales": []}}, out_dir=tmp_path / "native", progress=False)
     m = evaluate_ensemble(run_dir, {"solver": {"refine_scales": [1.5]}}, out_dir=tmp_path, progress=False)
-    assert not m["predictions_cached"]  # another key than the run's detections
+    assert not m["predictions_cached"]  # another key than any detections before
     assert json.loads((tmp_path / "evaluation.json").read_text())["solver"]["refine_scales"] == [1.5]
     assert resolve_settings(tmp_path).detection.refine_scales == (1.5,)
-    assert m["num_detections"] == written["num_detections"]
-    assert m["median_pixel_err_visible_px"] != written["median_pixel_err_visible_px"]
+    assert m["num_detections"] == native["num_detections"]
+    assert m["median_pixel_err_visible_px"] != native["median_pixel_err_visible_px"]
     again = evaluate_ensemble(tmp_path, out_dir=tmp_path / "again", progress=False)
     assert again["predictions_cached"] and again["recall_5cm_5deg"] == m["recall_5cm_5deg"]
 
     scene = Indoor6Scene(cfg.scene.root, cfg.scene.name)
-    plain, refining = Localizer.from_run(run_dir), Localizer.from_run(run_dir, refine_scales=[1.5])
+    plain, refining = (Localizer.from_run(run_dir, refine_scales=f) for f in ([], [1.5]))
     moved = []
     for j in scene.split_indices("test"):
         frame = scene.frames[j]

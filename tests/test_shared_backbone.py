@@ -61,11 +61,12 @@ def test_cpu_reference_trains_all_its_landmarks_as_one_head_of_the_shared_backbo
     assert (ref.model.architecture, ref.model.num_heads, ref.ensemble.name) == ("sldstar_shared", 1, "600x1")
     assert (ref.trainer.max_epochs, ref.optim.lr_step_epochs, ref.backbone.pretrained) == (34, 22, "imagenet")
     assert ref.trainer.check_val_every_n_epoch == 2
-    # its queries are refined on the image stretched by 1.25 and 1.5; the evaluation records it, the solver group
-    # and the quickstart leave it off
+    # its queries (and the quickstart's) are refined on the image stretched by 1.25 and 1.5, the evaluation records
+    # it; the solver group leaves it off, as the paper
     assert list(ref.solver.refine_scales) == [1.25, 1.5]
     assert EvaluationSettings.from_train_config(ref).detection.refine_scales == (1.25, 1.5)
-    assert list(compose_config("train", []).solver.refine_scales) == []
+    assert list(compose_config("train", []).solver.refine_scales) == [1.25, 1.5]
+    assert list(compose_config("train", ["experiment=indoor6_sldstar"]).solver.refine_scales) == []
     one_head_300 = compose_config("train", ["experiment=cpu_reference", "ensemble=300x1"])
     assert (one_head_300.ensemble.landmarks_per_member, one_head_300.model.num_heads) == (300, 1)
     two_heads = compose_config("train", ["experiment=cpu_reference", "ensemble=150x2"])

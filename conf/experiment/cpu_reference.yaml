@@ -36,11 +36,4 @@ trainer:
 # v^3 this recipe used before (docs/results.md, Table 3).
 solver:
   ransac_threshold_px: 12
-  # The networks also run on the query stretched by 1.25 and 1.5 (800 x 440, 960 x 528); the native input decides
-  # what is detected, the other two refine each position (sldstar.localization.detections). Chosen on the far val
-  # sessions of seeds 9 and 8 (two trainings each) over three other sets of scales and two other ways to merge them,
-  # then checked on the default val sessions of seeds 10, 9 and 8: the pixel error of visible landmarks falls on
-  # every one of those nine sessions (by 0.3-0.4 px), 2 cm / 2 deg gains 10 points summed over the four far and 15
-  # over the recipe's three default ones, 5 cm / 5 deg holds; about 5 times the network time per query image
-  # (docs/cpu_training.md, "Refinement across input scales"). The re-triangulation stays at the native input.
-  refine_scales: [1.25, 1.5]
+  # refine_scales: [1.25, 1.5] comes with the quickstart's settings (chosen on cpu_reference's val sessions, there)

@@ -29,6 +29,14 @@ solver:
   detection_method: quadratic  # log-odds parabola vertex: 1.71 px against 1.94 for the 5-cell window (val, same member)
   window: 5
   ransac_threshold_px: 8
+  # The networks also run on the query stretched by 1.25 and 1.5 (800 x 440, 960 x 528); the native input decides
+  # what is detected, the other two refine each position (sldstar.localization.detections; the re-triangulation stays
+  # at the native input). Chosen on the far val sessions of seeds 9 and 8 (cpu_reference's ensembles) over three other
+  # sets of scales and two other ways to merge them; on the default val sessions the pixel error of visible landmarks
+  # falls by 0.3-0.5 px everywhere and 2 cm / 2 deg gains 15 points over cpu_reference's seeds 10, 9, 8 and 15 over
+  # this experiment's seeds 10 and 9, 5 cm / 5 deg holding or rising; 5-9 times the network time per query image
+  # (docs/cpu_training.md, "Refinement across input scales" and "The quickstart")
+  refine_scales: [1.25, 1.5]
 data:
   # heatmap Gaussian of 1 cell (8 px) instead of the official 2.5: sharper peaks, measured on val (one member,
   # 16 epochs): median angular error 0.24 deg against 0.29, sub-pixel error 1.7 px against 2.1 (docs/cpu_training.md)

@@ -5,7 +5,7 @@ detection_threshold: 0.3
 detection_method: window     # window: weighted mean in a window x window patch at the peak (paper); global_centroid: official
 window: 17                   # heatmap cells
 # input scales whose detections refine each detection's position (the native input decides what is detected):
-# [] = the native input only (paper); [1.25, 1.5] runs the networks about 5 times as long per query image
+# [] = the native input only (paper); [1.25, 1.5] runs the networks 5-9 times as long per query image on a CPU
 # (sldstar.localization.detections, "Refinement across input scales")
 refine_scales: []
 method: prosac               # prosac | poselib (optional package) | official
