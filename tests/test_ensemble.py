@@ -48,8 +48,7 @@ def test_members_must_be_disjoint_and_compatible():
 
 def test_detections_at_other_sizes_refine_positions_only():
     """detect_at_sizes: the native input alone gives detect()'s detections; with other sizes the detected flags and
-    peaks stay the native ones, each position moves only within the refinement radius, and the exported runtimes
-    (one fixed input size) refuse them."""
+    peaks stay the native ones, and each position moves only within the refinement radius."""
     from sldstar.localization.detections import REFINE_RADIUS_PX
 
     ens = Ensemble(_members(2))
@@ -66,6 +65,3 @@ def test_detections_at_other_sizes_refine_positions_only():
     np.testing.assert_array_equal(refined.peak, plain.peak)
     moved = np.linalg.norm(refined.uv - plain.uv, axis=-1)
     assert moved.max() <= REFINE_RADIUS_PX + 1e-4 and moved.max() > 0
-    ens.runtime = "onnxruntime"
-    with pytest.raises(ValueError, match="refine_scales"):
-        ens.detect_at_sizes([x, big])

@@ -74,6 +74,10 @@ class Ensemble:
             raise ValueError("ensemble members share landmark ids; parts must be disjoint")
         self.landmarks_xyz = np.concatenate([m.landmarks_xyz for m in self.members])
         self._stacked = None
+        # An exported graph has one input size: the runners of each other size (the refinement's stretched inputs)
+        # are made on first use by ``export_at(size)`` (set by from_dir), one export per member and size.
+        self._runners_at = {tuple(self.image_size): self.runners}
+        self.export_at = None
 
     @classmethod
     def from_dir(cls, ensemble_dir: str | Path, device="cpu", runtime: str = "torch",
@@ -101,7 +105,18 @@ class Ensemble:
             runners = [runtimes.member_runner(m, ensemble_dir / entry["checkpoint"], m.hparams.image_size, runtime,
                                               precision, calibration, calibration_key)
                        for m, entry in zip(members, manifest["members"], strict=True)]
-        return cls(members, device, runners, runtime, precision)
+        ensemble = cls(members, device, runners, runtime, precision)
+        if runners is not None:
+            def export_at(size):
+                calibration, calibration_key = None, None
+                if precision == "int8":
+                    calibration, calibration_key = runtimes.ensemble_calibration(manifest, size)
+                return [runtimes.member_runner(m, ensemble_dir / entry["checkpoint"], size, runtime, precision,
+                                               calibration, calibration_key)
+                        for m, entry in zip(members, manifest["members"], strict=True)]
+
+            ensemble.export_at = export_at
+        return ensemble
 
     @property
     def export_files(self) -> list[Path]:
@@ -119,13 +134,23 @@ class Ensemble:
         """Heatmaps of every member: list of (B, L_k, h, w)."""
         images = images_B3HW.to(self.device)
         if mode == "sequential":
-            return [run(images) for run in self.runners]
+            return [run(images) for run in self.runners_for(images)]
         if mode == "batched":
             if (self.runtime, self.precision) != ("torch", "float32"):
                 raise ValueError(f"inference=batched is a PyTorch float32 mode; runtime={self.runtime} at "
                                  f"{self.precision} runs the members sequentially (inference=sequential)")
             return list(self._batched_forward(images))
         raise ValueError(f"unknown inference mode {mode!r}; expected one of {INFERENCE_MODES}")
+
+    def runners_for(self, images_B3HW: torch.Tensor) -> list:
+        """The runners for images of this size: the members themselves in eager PyTorch (any size), else the
+        exports at that size (made on first use, see ``export_at``)."""
+        if self.runtime == "torch" or self.export_at is None:
+            return self.runners
+        size = (int(images_B3HW.shape[-1]), int(images_B3HW.shape[-2]))
+        if size not in self._runners_at:
+            self._runners_at[size] = self.export_at(size)
+        return self._runners_at[size]
 
     def _batched_forward(self, images):
         sizes = {len(m.landmark_ids) for m in self.members}
@@ -163,10 +188,6 @@ class Ensemble:
         """Detections of one batch given at the sizes of :meth:`input_sizes` (``inputs[0]`` native): the native
         detections with their positions refined by the other sizes (``refine_across_scales``). Returns them and the
         seconds spent in the networks and in the detection."""
-        if len(inputs) > 1 and self.runtime != "torch":
-            raise ValueError(f"solver.refine_scales runs the networks at other input sizes, but runtime="
-                             f"{self.runtime} exported them at {tuple(self.image_size)} only; use runtime=torch or "
-                             "solver.refine_scales=[]")
         sync = torch.cuda.synchronize if self.device.type == "cuda" else (lambda: None)
         found, t_network, t_detection = [], 0.0, 0.0
         for x in inputs:

@@ -171,13 +171,21 @@ def _meta(path: Path) -> str:
     return path.with_name(path.name + ".meta.json").read_text()
 
 
+def export_dir_name(module, image_size) -> str:
+    """The member's export folder for an input size: ``export`` at its training size, ``export-<W>x<H>`` at another
+    (the refinement's stretched inputs, solver.refine_scales): an exported graph has one fixed input size."""
+    width, height = (int(s) for s in image_size)
+    native = tuple(int(s) for s in module.hparams.image_size) if hasattr(module, "hparams") else (width, height)
+    return EXPORT_DIR if (width, height) == native else f"{EXPORT_DIR}-{width}x{height}"
+
+
 def export_member(module, checkpoint: Path, image_size, runtime: str, precision: str,
                   calibration: Callable[[], np.ndarray] | None = None, calibration_key: dict | None = None) -> Path:
     """The file ``runtime`` runs for one member at ``precision`` (exported, quantized, converted as needed)."""
     check_runtime(runtime, precision)
     if runtime == "torch":
         return checkpoint
-    path = export_onnx(module, checkpoint, image_size, checkpoint.parent / EXPORT_DIR)
+    path = export_onnx(module, checkpoint, image_size, checkpoint.parent / export_dir_name(module, image_size))
     if precision == "int8":
         if calibration is None:
             raise RuntimeConfigError("int8 needs calibration images (see ensemble_calibration)")
