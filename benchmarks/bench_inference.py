@@ -42,7 +42,7 @@ from sldstar.localization.runtime import check_runtime
 from sldstar.localization.settings import overrides_from_dotlist, resolve_settings
 from sldstar.localization.solver import SolverConfig, solve_pose
 from sldstar.models.lightning_module import LandmarkDetectorModule
-from sldstar.pipelines.localize import DETECTION_KEYS, ensemble_scene, evaluate_ensemble, predict
+from sldstar.pipelines.localize import detection_settings, ensemble_scene, evaluate_ensemble, predict
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_RUNTIMES = ("torch:float32,torch:bfloat16,onnxruntime:float32,onnxruntime:int8,openvino:float32,"
@@ -86,7 +86,7 @@ def trained_ensemble_table(a, argv) -> None:
     if runtimes[0] != ("torch", "float32"):
         runtimes.insert(0, ("torch", "float32"))  # the baseline of every ratio
     settings = resolve_settings(ensemble_dir, overrides_from_dotlist(a.override))
-    detection = {k: settings.solver_group()[k] for k in DETECTION_KEYS}
+    detection = detection_settings(settings)  # the pipeline's predictions-cache key
     scene, downsample = ensemble_scene(ensemble_dir)
     frames = scene.split_indices("test")
     work = Path(tempfile.mkdtemp(prefix="bench_inference-"))

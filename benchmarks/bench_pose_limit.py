@@ -32,9 +32,9 @@ from sldstar.evaluation.metrics import FAILURE_ROT_ERR_DEG, FAILURE_TRANS_ERR_M,
 from sldstar.geometry import pose_error, project
 from sldstar.localization.detections import detection_weights
 from sldstar.localization.ensemble import Ensemble, find_ensemble_dir
-from sldstar.localization.settings import DETECTION_KEYS, overrides_from_dotlist, resolve_settings
+from sldstar.localization.settings import overrides_from_dotlist, resolve_settings
 from sldstar.localization.solver import solve_pose
-from sldstar.pipelines.localize import ensemble_scene, landmark_positions, predict
+from sldstar.pipelines.localize import detection_settings, ensemble_scene, landmark_positions, predict
 
 
 def main(argv=None):
@@ -47,7 +47,7 @@ def main(argv=None):
     ensemble_dir = find_ensemble_dir(a.ensemble)
     settings = resolve_settings(ensemble_dir, overrides_from_dotlist(a.override))
     cfg = settings.solver
-    detection = {k: settings.solver_group()[k] for k in DETECTION_KEYS}
+    detection = detection_settings(settings)  # the pipeline's predictions-cache key
     scene, downsample = ensemble_scene(ensemble_dir)
     frames = scene.split_indices(a.split)
     ensemble = Ensemble.from_dir(ensemble_dir, "cpu")

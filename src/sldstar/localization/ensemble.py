@@ -97,25 +97,20 @@ class Ensemble:
                 raise FileNotFoundError(f"{ckpt}: member {entry['member']} has no checkpoint (not trained yet?)")
             members.append(load_detector(ckpt).eval())
         runtimes.check_runtime(runtime, precision)
-        runners = None
-        if (runtime, precision) != ("torch", "float32"):
+        if (runtime, precision) == ("torch", "float32"):
+            return cls(members, device, None, runtime, precision)
+
+        def export_at(size):
+            """Each member's runner at input size (W, H), exported (and calibrated, for int8) at that size."""
             calibration, calibration_key = None, None
             if precision == "int8":
-                calibration, calibration_key = runtimes.ensemble_calibration(manifest, members[0].hparams.image_size)
-            runners = [runtimes.member_runner(m, ensemble_dir / entry["checkpoint"], m.hparams.image_size, runtime,
-                                              precision, calibration, calibration_key)
-                       for m, entry in zip(members, manifest["members"], strict=True)]
-        ensemble = cls(members, device, runners, runtime, precision)
-        if runners is not None:
-            def export_at(size):
-                calibration, calibration_key = None, None
-                if precision == "int8":
-                    calibration, calibration_key = runtimes.ensemble_calibration(manifest, size)
-                return [runtimes.member_runner(m, ensemble_dir / entry["checkpoint"], size, runtime, precision,
-                                               calibration, calibration_key)
-                        for m, entry in zip(members, manifest["members"], strict=True)]
+                calibration, calibration_key = runtimes.ensemble_calibration(manifest, size)
+            return [runtimes.member_runner(m, ensemble_dir / entry["checkpoint"], size, runtime, precision,
+                                           calibration, calibration_key)
+                    for m, entry in zip(members, manifest["members"], strict=True)]
 
-            ensemble.export_at = export_at
+        ensemble = cls(members, device, export_at(tuple(members[0].hparams.image_size)), runtime, precision)
+        ensemble.export_at = export_at
         return ensemble
 
     @property

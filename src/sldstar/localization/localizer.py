@@ -112,7 +112,7 @@ class Localizer:
             threshold=base.threshold if detection_threshold is None else detection_threshold,
             window=base.window if window is None else window,
             method=base.method if detection_method is None else detection_method,
-            refine_scales=tuple(base.refine_scales if refine_scales is None else refine_scales))
+            refine_scales=base.refine_scales if refine_scales is None else refine_scales)
         detection.validate()
         self.detection = {"threshold": detection.threshold, "window": detection.window, "method": detection.method,
                           "refine_scales": detection.refine_scales}

@@ -131,8 +131,6 @@ def detection_settings(settings: EvaluationSettings, refine: bool = True) -> dic
     detection = {k: group[k] for k in DETECTION_KEYS}
     if not refine or not detection["refine_scales"]:
         del detection["refine_scales"]
-    else:
-        detection["refine_scales"] = [float(f) for f in detection["refine_scales"]]
     return detection
 
 
