@@ -53,12 +53,15 @@ def test_the_model_group_gives_one_head_per_part():
 
 
 def test_cpu_reference_trains_all_its_landmarks_as_one_head_of_the_shared_backbone():
-    """experiment=cpu_reference: 600 x 1 as one head for 34 epochs, validated every other epoch, detections refined
-    across input scales; the recipes before
+    """experiment=cpu_reference: 1000 x 1 as one head for 34 epochs (the scene's ordered set as large), validated every
+    other epoch, detections refined across input scales, a 1 px Huber corner; the recipes before
     (one head of 300, two heads of 150) are overrides away, and `architecture=` still picks any network (sldstar:
     the two independent networks of the recipe before those; sld_public: the ablation's other row)."""
     ref = compose_config("train", ["experiment=cpu_reference"])
-    assert (ref.model.architecture, ref.model.num_heads, ref.ensemble.name) == ("sldstar_shared", 1, "600x1")
+    assert (ref.model.architecture, ref.model.num_heads, ref.ensemble.name) == ("sldstar_shared", 1, "1000x1")
+    assert ref.scene.num_landmarks == ref.ensemble.landmarks_per_member == 1000
+    # the quickstart keeps the solver group's corner
+    assert (ref.solver.refine_scale_px, compose_config("train", []).solver.refine_scale_px) == (1.0, 2.0)
     assert (ref.trainer.max_epochs, ref.optim.lr_step_epochs, ref.backbone.pretrained) == (34, 22, "imagenet")
     assert ref.trainer.check_val_every_n_epoch == 2
     # its queries (and the quickstart's) are refined on the image stretched by 1.25 and 1.5, the evaluation records

@@ -1,7 +1,7 @@
 # @package _global_
 # The configuration whose accuracy we track on CPU: the quickstart's setup (640x352, 64 px patches,
 # ImageNet-initialised EfficientNet-Lite0 with the cheaper stride surgery, the focal loss, 1-cell heatmaps, quadratic
-# sub-pixel peaks), 600 landmarks as one head on the backbone (model=sldstar_shared, ensemble=600x1), trained for
+# sub-pixel peaks), 1000 landmarks as one head on the backbone (model=sldstar_shared, ensemble=1000x1), trained for
 # 34 epochs with the learning rate halved after 22 and validated every other epoch: about 25 minutes on 2 cores.
 # Each value was chosen on the val sessions; the overrides that give the recipes before are in docs/cpu_training.md
 # (one head of 300 and two heads of 150 at its top; two independent networks in "The recipe before: two independent
@@ -11,11 +11,14 @@ defaults:
   # one backbone for all parts: 1.7-1.8x less time a step than two networks (two heads against two networks, val of
   # seed 2: 95 / 65 % at 5 cm / 5 deg and 2 cm / 2 deg against 80 / 47.5 %)
   - override /model: sldstar_shared
-  # one head for 600 landmarks: a step costs about 1.13 of one head of 300 (the heatmaps of 600 landmarks); on the
-  # val sessions of seeds 5 and 6 (36 epochs) 82.5 / 70 % within 2 cm / 2 deg against 65 / 82.5 % for 300, and
-  # 90 / 100 % within 5 cm / 5 deg against 80 / 100 %: more landmarks visible per val image (a median 51 / 75
-  # against 28 / 48)
-  - override /ensemble: 600x1
+  # one head for 1000 landmarks (the first 600 of the greedy order are the 600 of the recipe before): with the
+  # refinement across input scales, on the far val sessions of seeds 9 and 8 (four trainings) 290 / 377.5 summed
+  # points within 2 cm / 2 deg and 5 cm / 5 deg against 260 / 367.5 for 600; a step costs about what one of 600 does.
+  # Views the training walk lacks see few of 600, and the networks find fewer of them there: more landmarks keep
+  # enough (docs/cpu_training.md, "1000 landmarks with the refinement"). Before the refinement, 600 against 300.
+  - override /ensemble: 1000x1
+scene:
+  num_landmarks: 1000
 optim:
   lr_step_epochs: 22         # halve once late in the CPU budget, after 0.65 of it (official: every 40 of 200)
 trainer:
@@ -36,4 +39,8 @@ trainer:
 # v^3 this recipe used before (docs/results.md, Table 3).
 solver:
   ransac_threshold_px: 12
+  # Huber corner of the weighted refinement at 1 px instead of the solver group's 2: chosen with the refined
+  # detections on the far val sessions of seeds 9 and 8 and the default ones of 10, 11, 12, by one image
+  # (docs/cpu_training.md, "1000 landmarks with the refinement")
+  refine_scale_px: 1.0
   # refine_scales: [1.25, 1.5] comes with the quickstart's settings (chosen on cpu_reference's val sessions, there)
