@@ -154,7 +154,7 @@ def test_a_sweep_job_folder_name_fits_a_file_system_and_stays_unique():
 def test_colour_augmentation_group_keys_only_the_cast():
     from sldstar.pipelines.members import data_key
 
-    official = _compose(["experiment=cpu_reference"])
+    official = _compose(["experiment=cpu_reference", "augmentation=official"])
     colour = _compose(["experiment=cpu_reference", "augmentation=colour"])
     assert official.data.colour_stops == 0 and colour.data.colour_stops > 0 and colour.data.photometric
     assert "colour_stops" not in data_key(official.data)
@@ -165,7 +165,7 @@ def test_colour_augmentation_group_keys_only_the_cast():
 def test_colour_views_is_the_cast_plus_the_wider_jitter():
     from sldstar.pipelines.members import data_key
 
-    official = _compose(["experiment=cpu_reference"])
+    official = _compose(["experiment=cpu_reference", "augmentation=official"])
     both = _compose(["experiment=cpu_reference", "augmentation=colour_views"])
     by_keys = _compose(["experiment=cpu_reference", "augmentation=colour", "data.rotation_range=0.3",
                         "data.focal_range=[0.75,1.33]"])
@@ -181,7 +181,7 @@ def test_colour_views_is_the_cast_plus_the_wider_jitter():
 def test_sensor_augmentation_group_sets_the_jitter_and_keys_only_what_it_changes():
     from sldstar.pipelines.members import data_key
 
-    official = _compose(["experiment=cpu_reference"])
+    official = _compose(["experiment=cpu_reference", "augmentation=official"])
     sensor = _compose(["experiment=cpu_reference", "augmentation=sensor"])
     assert official.data.exposure_stops == 0 and official.data.noise_std == 0
     assert sensor.data.exposure_stops > 0 and sensor.data.noise_std > 0 and sensor.data.photometric

@@ -54,7 +54,8 @@ def test_the_model_group_gives_one_head_per_part():
 
 def test_cpu_reference_trains_all_its_landmarks_as_one_head_of_the_shared_backbone():
     """experiment=cpu_reference: 1000 x 1 as one head for 34 epochs (the scene's ordered set as large), validated every
-    other epoch, detections refined across input scales, a 1 px Huber corner; the recipes before
+    other epoch, the colour cast and the wider view jitter, detections refined across input scales, a 1 px Huber
+    corner; the recipes before
     (one head of 300, two heads of 150) are overrides away, and `architecture=` still picks any network (sldstar:
     the two independent networks of the recipe before those; sld_public: the ablation's other row)."""
     ref = compose_config("train", ["experiment=cpu_reference"])
@@ -64,6 +65,10 @@ def test_cpu_reference_trains_all_its_landmarks_as_one_head_of_the_shared_backbo
     assert (ref.solver.refine_scale_px, compose_config("train", []).solver.refine_scale_px) == (1.0, 2.0)
     assert (ref.trainer.max_epochs, ref.optim.lr_step_epochs, ref.backbone.pretrained) == (34, 22, "imagenet")
     assert ref.trainer.check_val_every_n_epoch == 2
+    # augmentation=colour_views (the cast and the wider view jitter); the quickstart keeps the official jitter
+    assert (ref.data.colour_stops, ref.data.rotation_range, list(ref.data.focal_range)) == (1.0, 0.3, [0.75, 1.33])
+    quick = compose_config("train", [])
+    assert (quick.data.colour_stops, quick.data.rotation_range, list(quick.data.focal_range)) == (0.0, 0.1, [0.9, 1.1])
     # its queries (and the quickstart's) are refined on the image stretched by 1.25 and 1.5, the evaluation records
     # it; the solver group leaves it off, as the paper
     assert list(ref.solver.refine_scales) == [1.25, 1.5]

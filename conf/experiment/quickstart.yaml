@@ -1,7 +1,8 @@
 # @package _global_
 # The default of `python src/train.py`: the synthetic scene, two networks of 150 landmarks at 640x352, 8 epochs.
 # Proves that every stage runs (generation, preparation, training, evaluation) in under 20 minutes on 2 CPU cores;
-# `experiment=cpu_reference` is the same setup as one network of 1000 landmarks for 34 epochs. Per training step the
+# `experiment=cpu_reference` is the same setup as one network of 1000 landmarks for 34 epochs, with a colour cast and
+# wider view jitter (augmentation=colour_views; here the official jitter). Per training step the
 # cost does not depend on the image size (the network sees 64 px patches), so the quickstart keeps the full
 # resolution that localization needs and saves time on epochs instead.
 defaults:
