@@ -2,7 +2,8 @@
 # The configuration whose accuracy we track on CPU: the quickstart's setup (640x352, 64 px patches,
 # ImageNet-initialised EfficientNet-Lite0 with the cheaper stride surgery, the focal loss, 1-cell heatmaps, quadratic
 # sub-pixel peaks), 1000 landmarks as one head on the backbone (model=sldstar_shared, ensemble=1000x1), trained for
-# 34 epochs with the learning rate halved after 22 and validated every other epoch: about 25 minutes on 2 cores.
+# 34 epochs with the learning rate halved after 22, validated every other epoch, with the colour cast and the wider
+# view jitter (augmentation=colour_views): 12-13 minutes on this project's faster 2-core host, 25-30 on the slower.
 # Each value was chosen on the val sessions; the overrides that give the recipes before are in docs/cpu_training.md
 # (one head of 300 and two heads of 150 at its top; two independent networks in "The recipe before: two independent
 # networks").
