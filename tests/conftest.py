@@ -40,11 +40,14 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
 
 #: Training overrides of the shared tiny ensemble: one epoch of two steps of 2 patches of 32 px per member (seconds
 #: on a CPU), one validation image, the scene at full size (160 x 120), and detection threshold 0, so that the barely
-#: trained networks detect every landmark and an evaluation exercises the solver. Not an ensemble size: add
-#: ``ensemble=...``.
+#: trained networks detect every landmark and an evaluation exercises the solver; the official jitter, whatever the
+#: quickstart trains with, so that the barely trained networks' heatmaps (which the detection checks read: a stretched
+#: query refines a position only where it detects the landmark within a few pixels of the native input) do not change
+#: with the quickstart's augmentation. Not an ensemble size: add ``ensemble=...``.
 TINY_TRAINING = ["trainer=cpu", "trainer.max_epochs=1", "trainer.limit_train_batches=2",
                  "trainer.enable_progress_bar=false", "data.patch_size=32", "data.batch_size=2", "data.num_workers=0",
-                 "data.val_max_images=1", "scene.image_downsample=1", "solver.detection_threshold=0.0"]
+                 "data.val_max_images=1", "scene.image_downsample=1", "solver.detection_threshold=0.0",
+                 "augmentation=official"]
 
 
 def compose_config(name: str, overrides: list[str]):

@@ -65,10 +65,8 @@ def test_cpu_reference_trains_all_its_landmarks_as_one_head_of_the_shared_backbo
     assert (ref.solver.refine_scale_px, compose_config("train", []).solver.refine_scale_px) == (1.0, 2.0)
     assert (ref.trainer.max_epochs, ref.optim.lr_step_epochs, ref.backbone.pretrained) == (34, 22, "imagenet")
     assert ref.trainer.check_val_every_n_epoch == 2
-    # augmentation=colour_views (the cast and the wider view jitter); the quickstart keeps the official jitter
+    # augmentation=colour_views (the cast and the wider view jitter), as the quickstart's
     assert (ref.data.colour_stops, ref.data.rotation_range, list(ref.data.focal_range)) == (1.0, 0.3, [0.75, 1.33])
-    quick = compose_config("train", [])
-    assert (quick.data.colour_stops, quick.data.rotation_range, list(quick.data.focal_range)) == (0.0, 0.1, [0.9, 1.1])
     # its queries (and the quickstart's) are refined on the image stretched by 1.25 and 1.5, the evaluation records
     # it; the solver group leaves it off, as the paper
     assert list(ref.solver.refine_scales) == [1.25, 1.5]
@@ -82,6 +80,22 @@ def test_cpu_reference_trains_all_its_landmarks_as_one_head_of_the_shared_backbo
     for architecture in ("sldstar", "sld_public"):
         cfg = compose_config("train", ["experiment=cpu_reference", f"architecture={architecture}", "ensemble=150x2"])
         assert cfg.model.architecture == architecture and "num_heads" not in cfg.model
+
+
+def test_the_quickstart_trains_two_independent_networks_of_500_with_the_cast_and_the_wider_jitter():
+    """`python src/train.py`: all 1000 landmarks of the synthetic scene's ordered set as two independent SLD*
+    networks of 500 (the paper's a x b ensemble, not heads of one backbone), 8 epochs, augmentation=colour_views;
+    the recipe before (150 x 2, the official jitter) is two overrides away."""
+    quick = compose_config("train", [])
+    assert (quick.ensemble.name, quick.model.architecture, "num_heads" in quick.model) == ("500x2", "sldstar", False)
+    assert quick.scene.num_landmarks == 2 * quick.ensemble.landmarks_per_member == 1000
+    jitter = (quick.data.colour_stops, quick.data.rotation_range, list(quick.data.focal_range))
+    assert jitter == (1.0, 0.3, [0.75, 1.33])
+    assert (quick.trainer.max_epochs, quick.backbone.pretrained) == (8, "imagenet")
+    before = compose_config("train", ["ensemble=150x2", "augmentation=official"])
+    assert (before.ensemble.landmarks_per_member, before.data.colour_stops, before.data.rotation_range) == (150, 0, 0.1)
+    # the tiny test scene keeps its own ordered set
+    assert compose_config("train", ["scene=synthetic_tiny"]).scene.num_landmarks == 80
 
 
 @pytest.fixture(scope="module")

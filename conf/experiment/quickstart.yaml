@@ -1,13 +1,19 @@
 # @package _global_
-# The default of `python src/train.py`: the synthetic scene, two networks of 150 landmarks at 640x352, 8 epochs.
-# Proves that every stage runs (generation, preparation, training, evaluation) in under 20 minutes on 2 CPU cores;
-# `experiment=cpu_reference` is the same setup as one network of 1000 landmarks for 34 epochs, with a colour cast and
-# wider view jitter (augmentation=colour_views; here the official jitter). Per training step the
-# cost does not depend on the image size (the network sees 64 px patches), so the quickstart keeps the full
-# resolution that localization needs and saves time on epochs instead.
+# The default of `python src/train.py`: the synthetic scene, two networks of 500 landmarks (its ordered set of 1000,
+# scene.num_landmarks) at 640x352, 8 epochs, with the colour cast and the wider view jitter (augmentation=colour_views).
+# Shows a working localizer (every stage: generation, preparation, training, evaluation) in under 20 minutes on 2 CPU
+# cores; `experiment=cpu_reference` is the same setup as one network of 1000 landmarks (one head of the shared
+# backbone) for 34 epochs. Per training step the cost hardly depends on the image size or on the number of landmarks
+# (the network sees 64 px patches), so the quickstart keeps the full resolution that localization needs and all
+# 1000 landmarks, and saves time on epochs instead.
 defaults:
   - override /scene: synthetic
-  - override /ensemble: 150x2
+  # two networks of 500 and the cast with the wider jitter, against two of 150 with the official jitter: on the far val
+  # sessions of seeds 9, 8, 14, 15 (one training each) 92.5 / 197.5 / 320 summed points within 1 / 2 / 5 cm-deg
+  # against 42.5 / 127.5 / 275, the cast and jitter alone 30 / 167.5 / 320; 5 % more time a job
+  # (docs/cpu_training.md, "The quickstart")
+  - override /ensemble: 500x2
+  - override /augmentation: colour_views
   - override /trainer: cpu
   - override /loss: focal     # the official summed MSE, ImageNet weights and all, detects 0.4 % of val landmarks after 300 steps (docs/cpu_training.md)
 scene:

@@ -3,7 +3,7 @@ kind: synthetic
 root: ${paths.data_dir}
 name: synthetic
 image_downsample: 1          # 640x360 -> 640x352 (Indoor-6 resize rule: multiples of 32)
-num_landmarks: 600           # size of the ordered landmark set; ensembles use its first a*b landmarks
+num_landmarks: 1000          # size of the ordered landmark set (Indoor-6's too); ensembles use its first a*b landmarks
 landmark_tag: s              # file names: landmarks-<N><tag>.txt (a config hash is appended, see prepare)
 generator: {}                # SyntheticSceneConfig fields (sldstar.scene.synthetic); {} = its defaults
 # Scene-scale preparation constants (the synthetic rooms are a few metres across, Indoor-6 scenes tens).
