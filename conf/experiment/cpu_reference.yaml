@@ -18,10 +18,10 @@ defaults:
   # Views the training walk lacks see few of 600, and the networks find fewer of them there: more landmarks keep
   # enough (docs/cpu_training.md, "1000 landmarks with the refinement"). Before the refinement, 600 against 300.
   - override /ensemble: 1000x1
-  # the colour cast and the wider view jitter (+-0.3 rad, focal 0.75-1.33): on four far val sessions (seeds 9, 8, 14,
-  # 15, recipe against colour_views trainings) 325 / 382.5 summed points within 2 cm / 2 deg and 5 cm / 5 deg against
-  # 312.5 / 375 (docs/cpu_training.md, "The view jitter with 1000 landmarks")
-  - override /augmentation: colour_views
+  # augmentation=colour_views (the colour cast and the wider view jitter) comes with the quickstart; chosen for this
+  # experiment on its own: on four far val sessions (seeds 9, 8, 14, 15) 325 / 382.5 summed points within 2 cm / 2 deg
+  # and 5 cm / 5 deg against 312.5 / 375 with the official jitter (docs/cpu_training.md, "The view jitter with 1000
+  # landmarks")
 scene:
   num_landmarks: 1000
 optim:
