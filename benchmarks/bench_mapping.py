@@ -6,7 +6,8 @@
 
 Rows (one fresh models folder per run, so nothing is reused or copied from an earlier ensemble):
 
-- ``independent``: the default recipe (``python src/train.py``: the quickstart's settings, one SLD* network per part).
+- ``independent``: ``experiment=cpu_ensemble`` (the CPU settings of the quickstart, one SLD* network per part, 8
+  epochs each).
 - ``shared``: the same recipe with ``model=sldstar_shared`` (one backbone, one head per part, trained together).
 - ``independent+<runtime>`` / ``shared+<runtime>``: the map above, exported for ``--runtime`` at ``--precision``
   (``python -m sldstar.localization.runtime``; int8 includes its calibration), evaluated with that runtime.
@@ -34,7 +35,8 @@ from pathlib import Path
 from hydra.core.override_parser.overrides_parser import OverridesParser
 
 REPO = Path(__file__).resolve().parents[1]
-RECIPES = {"independent": [], "shared": ["model=sldstar_shared"]}
+# the quickstart itself trains one shared head; cpu_ensemble keeps the two recipes' epochs and settings equal
+RECIPES = {"independent": ["experiment=cpu_ensemble"], "shared": ["experiment=cpu_ensemble", "model=sldstar_shared"]}
 PREPARE_GROUPS = ("scene", "visibility", "paths", "prepare")  # the overrides src/prepare.py takes too
 
 

@@ -43,8 +43,10 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
 #: trained networks detect every landmark and an evaluation exercises the solver; the official jitter, whatever the
 #: quickstart trains with, so that the barely trained networks' heatmaps (which the detection checks read: a stretched
 #: query refines a position only where it detects the landmark within a few pixels of the native input) do not change
-#: with the quickstart's augmentation. Not an ensemble size: add ``ensemble=...``.
-TINY_TRAINING = ["trainer=cpu", "trainer.max_epochs=1", "trainer.limit_train_batches=2",
+#: with the quickstart's augmentation. The CPU settings of ``experiment=cpu_ensemble``, independent networks (the
+#: quickstart trains one shared network; the tests that need one say ``model=sldstar_shared``), validated every epoch.
+#: Not an ensemble size: add ``ensemble=...``.
+TINY_TRAINING = ["experiment=cpu_ensemble", "trainer=cpu", "trainer.max_epochs=1", "trainer.limit_train_batches=2",
                  "trainer.enable_progress_bar=false", "data.patch_size=32", "data.batch_size=2", "data.num_workers=0",
                  "data.val_max_images=1", "scene.image_downsample=1", "solver.detection_threshold=0.0",
                  "augmentation=official"]
@@ -175,7 +177,8 @@ def train_tiny_ensemble(tiny_overrides: list[str], models_dir: Path, run_dir: Pa
     old = os.getcwd()
     os.chdir(run_dir)  # without Hydra the run directory is the working directory
     try:
-        cfg = compose_config("train", [*tiny_overrides, f"paths.models_dir={models_dir}", "trainer=debug",
+        cfg = compose_config("train", [*tiny_overrides, f"paths.models_dir={models_dir}", "experiment=cpu_ensemble",
+                                       "trainer=debug",
                                        "data.patch_size=32", "data.batch_size=2", "data.num_workers=0",
                                        "data.val_max_images=1", "scene.image_downsample=1", *extra])
         result = run(cfg)

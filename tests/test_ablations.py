@@ -46,6 +46,8 @@ def test_preset_jobs(name):
     for combo in itertools.product(*[[f"{k}={v}" for v in vals] for k, vals in params.items()]):
         job = _compose([f"ablation={name}", *combo])
         assert job.scene.kind == ("indoor6" if paper else "synthetic")
+        if not paper:  # experiment=cpu_ensemble: independent networks of 8 epochs, not the quickstart's shared head
+            assert "num_heads" not in job.model and job.trainer.max_epochs == 8, combo
         key, value = combo[0].split("=")
         if key == "ensemble":
             a, b = (int(x) for x in value.split("x"))
@@ -73,7 +75,7 @@ def assert_public_sld_recipe(job):
 def test_public_sld_option_on_any_experiment():
     """architecture=sld_public gives main's recipe whatever the experiment sets (the quickstart's 5-cell window
     and 8 px threshold are SLD*'s CPU choices); the ResNet-18 SLD stays an option."""
-    for experiment in ("quickstart", "cpu_reference", "indoor6_sldstar"):
+    for experiment in ("quickstart", "cpu_ensemble", "cpu_reference", "indoor6_sldstar"):
         assert_public_sld_recipe(_compose([f"experiment={experiment}", "architecture=sld_public"]))
     sld = _compose(["architecture=sld"])
     assert (sld.model.architecture, sld.backbone.name) == ("sld", "resnet18")
@@ -107,7 +109,13 @@ def test_paper_experiment_is_the_official_recipe_in_every_constant():
     assert resolved == OFFICIAL_RECIPE
 
 
-@pytest.mark.parametrize("experiment", ["quickstart", "cpu_reference", "indoor6_sldstar"])
+def test_an_experiment_on_the_command_line_replaces_the_quick_presets_own():
+    """`ablation=partition experiment=cpu_reference ensemble=500x2`: the criteria compared on cpu_reference's heads."""
+    job = _compose(["ablation=partition", "experiment=cpu_reference", "ensemble=500x2"])
+    assert (job.model.architecture, job.model.num_heads, job.trainer.max_epochs) == ("sldstar_shared", 2, 34)
+
+
+@pytest.mark.parametrize("experiment", ["quickstart", "cpu_ensemble", "cpu_reference", "indoor6_sldstar"])
 def test_every_experiment_starts_from_the_imagenet_weights(experiment):
     cfg = _compose([f"experiment={experiment}"])
     assert cfg.backbone.pretrained == "imagenet" and cfg.backbone.name == "tf_efficientnet_lite0"

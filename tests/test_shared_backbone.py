@@ -82,17 +82,33 @@ def test_cpu_reference_trains_all_its_landmarks_as_one_head_of_the_shared_backbo
         assert cfg.model.architecture == architecture and "num_heads" not in cfg.model
 
 
-def test_the_quickstart_trains_two_independent_networks_of_500_with_the_cast_and_the_wider_jitter():
-    """`python src/train.py`: all 1000 landmarks of the synthetic scene's ordered set as two independent SLD*
-    networks of 500 (the paper's a x b ensemble, not heads of one backbone), 8 epochs, augmentation=colour_views;
-    the recipe before (150 x 2, the official jitter) is two overrides away."""
+def test_the_quickstart_trains_one_head_of_1000_for_16_epochs_with_the_cast_and_the_wider_jitter():
+    """`python src/train.py`: all 1000 landmarks of the synthetic scene's ordered set as one head on the shared
+    backbone, 16 epochs with the lr halved after 10, validated every other epoch, augmentation=colour_views; the
+    quickstart before (two independent networks of 500, 8 epochs) is experiment=cpu_ensemble, and cpu_reference is
+    the quickstart trained longer."""
     quick = compose_config("train", [])
-    assert (quick.ensemble.name, quick.model.architecture, "num_heads" in quick.model) == ("500x2", "sldstar", False)
-    assert quick.scene.num_landmarks == 2 * quick.ensemble.landmarks_per_member == 1000
+    assert (quick.ensemble.name, quick.model.architecture, quick.model.num_heads) == ("1000x1", "sldstar_shared", 1)
+    assert quick.scene.num_landmarks == quick.ensemble.landmarks_per_member == 1000
     jitter = (quick.data.colour_stops, quick.data.rotation_range, list(quick.data.focal_range))
     assert jitter == (1.0, 0.3, [0.75, 1.33])
-    assert (quick.trainer.max_epochs, quick.backbone.pretrained) == (8, "imagenet")
-    before = compose_config("train", ["ensemble=150x2", "augmentation=official"])
+    assert (quick.trainer.max_epochs, quick.optim.lr_step_epochs, quick.trainer.check_val_every_n_epoch) == (16, 10, 2)
+    assert quick.backbone.pretrained == "imagenet"
+    ref = compose_config("train", ["experiment=cpu_reference"])
+    for key in ("model", "ensemble", "data", "backbone", "scene"):  # cpu_reference changes the schedule and solver only
+        assert ref[key] == quick[key], key
+    assert ref.optim.loss == quick.optim.loss == "focal"
+
+
+def test_cpu_ensemble_trains_two_independent_networks_of_500_for_8_epochs():
+    """experiment=cpu_ensemble: the paper's a x b ensemble (independent networks, not heads of one backbone) with
+    the quickstart's CPU settings; the quickstart before it (150 x 2, the official jitter) is two overrides away."""
+    ens = compose_config("train", ["experiment=cpu_ensemble"])
+    assert (ens.ensemble.name, ens.model.architecture, "num_heads" in ens.model) == ("500x2", "sldstar", False)
+    assert (ens.trainer.max_epochs, ens.optim.lr_step_epochs, ens.trainer.check_val_every_n_epoch) == (8, 40, 1)
+    quick = compose_config("train", [])
+    assert (ens.data, ens.solver, ens.backbone) == (quick.data, quick.solver, quick.backbone)
+    before = compose_config("train", ["experiment=cpu_ensemble", "ensemble=150x2", "augmentation=official"])
     assert (before.ensemble.landmarks_per_member, before.data.colour_stops, before.data.rotation_range) == (150, 0, 0.1)
     # the tiny test scene keeps its own ordered set
     assert compose_config("train", ["scene=synthetic_tiny"]).scene.num_landmarks == 80

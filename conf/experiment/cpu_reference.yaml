@@ -1,37 +1,30 @@
 # @package _global_
-# The configuration whose accuracy we track on CPU: the quickstart's setup (640x352, 64 px patches,
-# ImageNet-initialised EfficientNet-Lite0 with the cheaper stride surgery, the focal loss, 1-cell heatmaps, quadratic
-# sub-pixel peaks), 1000 landmarks as one head on the backbone (model=sldstar_shared, ensemble=1000x1), trained for
-# 34 epochs with the learning rate halved after 22, validated every other epoch, with the colour cast and the wider
-# view jitter (augmentation=colour_views): 12-13 minutes on this project's faster 2-core host, 25-30 on the slower.
+# The configuration whose accuracy we track on CPU: the quickstart (640x352, 64 px patches, ImageNet-initialised
+# EfficientNet-Lite0 with the cheaper stride surgery, the focal loss, 1-cell heatmaps, quadratic sub-pixel peaks,
+# 1000 landmarks as one head on the backbone, validated every other epoch, the colour cast and the wider view jitter)
+# trained for 34 epochs instead of 16, the learning rate halved after 22: 12-13 minutes on this project's faster
+# 2-core host, 22-30 on the slower.
 # Each value was chosen on the val sessions; the overrides that give the recipes before are in docs/cpu_training.md
 # (one head of 300 and two heads of 150 at its top; two independent networks in "The recipe before: two independent
 # networks").
 defaults:
+  # one head of 1000 landmarks on the shared backbone (model=sldstar_shared, ensemble=1000x1) comes with the quickstart,
+  # chosen for this experiment first: one backbone for all parts costs 1.7-1.8x less time a step than two networks
+  # (two heads against two networks, val of seed 2: 95 / 65 % at 5 cm / 5 deg and 2 cm / 2 deg against 80 / 47.5 %);
+  # one head for 1000 landmarks against 600, with the refinement across input scales, on the far val sessions of
+  # seeds 9 and 8 (four trainings) 290 / 377.5 summed points within 2 cm / 2 deg and 5 cm / 5 deg against 260 / 367.5:
+  # views the training walk lacks see few of 600 (docs/cpu_training.md, "1000 landmarks with the refinement").
+  # augmentation=colour_views (the colour cast and the wider view jitter) likewise: on four far val sessions (seeds
+  # 9, 8, 14, 15) 325 / 382.5 summed points within 2 cm / 2 deg and 5 cm / 5 deg against 312.5 / 375 with the
+  # official jitter (docs/cpu_training.md, "The view jitter with 1000 landmarks")
   - quickstart
-  # one backbone for all parts: 1.7-1.8x less time a step than two networks (two heads against two networks, val of
-  # seed 2: 95 / 65 % at 5 cm / 5 deg and 2 cm / 2 deg against 80 / 47.5 %)
-  - override /model: sldstar_shared
-  # one head for 1000 landmarks (the first 600 of the greedy order are the 600 of the recipe before): with the
-  # refinement across input scales, on the far val sessions of seeds 9 and 8 (four trainings) 290 / 377.5 summed
-  # points within 2 cm / 2 deg and 5 cm / 5 deg against 260 / 367.5 for 600; a step costs about what one of 600 does.
-  # Views the training walk lacks see few of 600, and the networks find fewer of them there: more landmarks keep
-  # enough (docs/cpu_training.md, "1000 landmarks with the refinement"). Before the refinement, 600 against 300.
-  - override /ensemble: 1000x1
-  # augmentation=colour_views (the colour cast and the wider view jitter) comes with the quickstart; chosen for this
-  # experiment on its own: on four far val sessions (seeds 9, 8, 14, 15) 325 / 382.5 summed points within 2 cm / 2 deg
-  # and 5 cm / 5 deg against 312.5 / 375 with the official jitter (docs/cpu_training.md, "The view jitter with 1000
-  # landmarks")
-scene:
-  num_landmarks: 1000
 optim:
   lr_step_epochs: 22         # halve once late in the CPU budget, after 0.65 of it (official: every 40 of 200)
 trainer:
   max_epochs: 34
-  # Validation (16 val images, about 5 s) only every other epoch: the best epoch of every cpu_reference training so
-  # far was one of the last 9, so best.ckpt still comes from the even epochs at the end (last.ckpt is saved every
-  # epoch). With the 34 epochs the job from an empty scene folder fits 30 minutes at this host's usual speed.
-  check_val_every_n_epoch: 2
+  # validated every other epoch as the quickstart (16 val images, about 5 s): the best epoch of every cpu_reference
+  # training so far was one of the last 9, so best.ckpt still comes from the even epochs at the end (last.ckpt is
+  # saved every epoch). With the 34 epochs the job from an empty scene folder fits 30 minutes at this host's usual speed.
   # per job, a guard against a stalled machine, not a budget: 34 epochs take about 25 min here, more while anything
   # else shares the cores. Not in the ensemble key; done.json records a member it stopped, and a rerun with a larger
   # guard trains it on.
