@@ -115,6 +115,21 @@ def test_an_experiment_on_the_command_line_replaces_the_quick_presets_own():
     assert (job.model.architecture, job.model.num_heads, job.trainer.max_epochs) == ("sldstar_shared", 2, 34)
 
 
+def test_a_partition_criterion_on_one_part_is_flagged(caplog):
+    """`python src/train.py partition=kmeans` on the quickstart's 1000 x 1 changes nothing: the job says so."""
+    from sldstar.pipelines.train import warn_if_one_part
+
+    caplog.set_level("WARNING", logger="sldstar")
+    quick = _compose(["partition=kmeans"])
+    warn_if_one_part(quick.partition.criterion, quick.ensemble.num_members, quick.ensemble.name)
+    assert "partition=kmeans on ensemble 1000x1, one part" in caplog.text
+    caplog.clear()
+    for overrides in (["ablation=partition", "partition=kmeans"], []):  # several parts, or the default criterion
+        job = _compose(overrides)
+        warn_if_one_part(job.partition.criterion, job.ensemble.num_members, job.ensemble.name)
+    assert caplog.text == ""
+
+
 @pytest.mark.parametrize("experiment", ["quickstart", "cpu_ensemble", "cpu_reference", "indoor6_sldstar"])
 def test_every_experiment_starts_from_the_imagenet_weights(experiment):
     cfg = _compose([f"experiment={experiment}"])

@@ -151,6 +151,15 @@ def _score(checkpoint) -> float | None:
     return None if s is None else float(s)
 
 
+def warn_if_one_part(criterion: str, num_parts: int, ensemble_name: str) -> None:
+    """Warn that a partition criterion other than ``default`` changes nothing on an ensemble of one part (the
+    quickstart's 1000 x 1): a sweep over criteria there compares one network with itself."""
+    if num_parts == 1 and criterion != "default":
+        log.warning("partition=%s on ensemble %s, one part: every criterion gives the same landmarks; compare "
+                    "criteria on several parts (ablation=partition runs experiment=cpu_ensemble, 500 x 2)",
+                    criterion, ensemble_name)
+
+
 def run(cfg: DictConfig):
     """Hydra entry: returns the ensemble's recall at 5 cm / 5 deg (for sweepers), or None if not evaluated."""
     validate_config(cfg)  # every group, before any expensive work
@@ -163,6 +172,7 @@ def run(cfg: DictConfig):
                          f"{prepared.num_landmarks}; raise scene.num_landmarks")
     landmarks = prepared.landmarks
     visibility = prepared.visibility(cfg.visibility.source)
+    warn_if_one_part(cfg.partition.criterion, b, cfg.ensemble.name)
     parts = member_parts(cfg, partition_landmarks(landmarks[: a * b], b, cfg.partition.criterion,
                                                   seed=cfg.partition.seed))
     coverage = part_coverage(visibility, parts, prepared.scene.split_indices("train"))
