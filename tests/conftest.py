@@ -178,8 +178,7 @@ def train_tiny_ensemble(tiny_overrides: list[str], models_dir: Path, run_dir: Pa
     os.chdir(run_dir)  # without Hydra the run directory is the working directory
     try:
         cfg = compose_config("train", [*tiny_overrides, f"paths.models_dir={models_dir}", "experiment=cpu_ensemble",
-                                       "trainer=debug",
-                                       "data.patch_size=32", "data.batch_size=2", "data.num_workers=0",
+                                       "trainer=debug", "data.patch_size=32", "data.batch_size=2", "data.num_workers=0",
                                        "data.val_max_images=1", "scene.image_downsample=1", *extra])
         result = run(cfg)
     finally:

@@ -182,7 +182,8 @@ def test_the_ensemble_key_fingerprints_the_label_file_content(tiny_prepared, tin
     write_visibility(scene.landmarks_dir / "visibility-40v1_depth_normal.txt", vis)
     overrides = [f"paths.data_dir={root}", "scene=synthetic_tiny", "logger=csv", "visibility=release",
                  "visibility.landmark_file=landmarks-40v1.txt",
-                 "visibility.visibility_file=visibility-40v1_depth_normal.txt", "experiment=cpu_ensemble", "ensemble=20x2"]
+                 "visibility.visibility_file=visibility-40v1_depth_normal.txt", "experiment=cpu_ensemble",
+                 "ensemble=20x2"]
     cfg = compose_config("train", overrides)
     first = prepare_from_config(cfg)
     dir_before, key_before = ensemble_dir(cfg, first), member_key(cfg, first, np.arange(20), 0)
@@ -200,7 +201,8 @@ def test_the_ensemble_key_fingerprints_the_label_file_content(tiny_prepared, tin
 def _training(root: Path, models: Path, *extra, epochs: int = 1):
     """A tiny training config: two steps of 2 patches of 32 px per epoch, no evaluation."""
     return compose_config("train", [f"paths.data_dir={root}", "scene=synthetic_tiny", "logger=csv",
-                                    f"paths.models_dir={models}", "experiment=cpu_ensemble", "ensemble=20x1", "trainer=cpu",
+                                    f"paths.models_dir={models}", "experiment=cpu_ensemble", "ensemble=20x1",
+                                    "trainer=cpu",
                                     f"trainer.max_epochs={epochs}", "trainer.limit_train_batches=2",
                                     "trainer.enable_progress_bar=false", "data.patch_size=32", "data.batch_size=2",
                                     "data.num_workers=0", "data.val_max_images=1", "scene.image_downsample=1",

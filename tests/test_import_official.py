@@ -110,7 +110,8 @@ def official_like_member(tiny_prepared, tiny_overrides, tmp_path_factory):
     from sldstar.pipelines.train import run
 
     run_dir = tmp_path_factory.mktemp("official_like")
-    cfg = compose_config("train", [*tiny_overrides, f"paths.models_dir={run_dir / 'models'}", "experiment=cpu_ensemble", "ensemble=20x1",
+    cfg = compose_config("train", [*tiny_overrides, f"paths.models_dir={run_dir / 'models'}", "experiment=cpu_ensemble",
+                                   "ensemble=20x1",
                                    "loss=mse", "backbone.stride_mode=surgery", "model.normalize_input=none",
                                    "trainer=debug", "data.patch_size=32", "data.batch_size=2", "data.num_workers=0",
                                    "data.val_max_images=1", "scene.image_downsample=1", "evaluate=false"])

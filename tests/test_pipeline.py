@@ -480,9 +480,9 @@ def test_sld_baseline_trains_and_localizes(tiny_overrides, tiny_prepared, tmp_pa
 
     monkeypatch.chdir(tmp_path)
     cfg = compose_config("train", [*tiny_overrides, f"paths.models_dir={tmp_path / 'models'}", "architecture=sld",
-                                   "experiment=cpu_ensemble",
-                                   "ensemble=20x1", "trainer=debug", "data.patch_size=32", "data.batch_size=2",
-                                   "data.num_workers=0", "data.val_max_images=1", "scene.image_downsample=1"])
+                                   "experiment=cpu_ensemble", "ensemble=20x1", "trainer=debug", "data.patch_size=32",
+                                   "data.batch_size=2", "data.num_workers=0", "data.val_max_images=1",
+                                   "scene.image_downsample=1"])
     recall = run(cfg)
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["recall_5cm_5deg"] == recall and metrics["num_landmarks"] == 20
@@ -498,10 +498,9 @@ def test_public_sld_trains_and_localizes_with_its_recipe(tiny_overrides, tiny_pr
 
     monkeypatch.chdir(tmp_path)
     cfg = compose_config("train", [*tiny_overrides, f"paths.models_dir={tmp_path / 'models'}",
-                                   "experiment=cpu_ensemble", "architecture=sld_public", "ensemble=20x1", "trainer=debug",
-                                   "data.patch_size=32",
-                                   "data.batch_size=2", "data.num_workers=0", "data.val_max_images=1",
-                                   "scene.image_downsample=1"])
+                                   "experiment=cpu_ensemble", "architecture=sld_public", "ensemble=20x1",
+                                   "trainer=debug", "data.patch_size=32", "data.batch_size=2", "data.num_workers=0",
+                                   "data.val_max_images=1", "scene.image_downsample=1"])
     recall = run(cfg)
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["recall_5cm_5deg"] == recall and metrics["num_landmarks"] == 20
