@@ -28,6 +28,7 @@ solver:                 # the keys of conf/solver/prosac.yaml (tests/test_evalua
   ransac_threshold_deg: ???
   ransac_iterations: ???
   confidence: ???
+  ransac_samplers: ???
   ransac_local_optimization: ???
   refine: ???
   refine_loss: ???

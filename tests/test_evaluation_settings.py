@@ -81,13 +81,17 @@ def test_an_older_folder_is_read_through_its_training_config(tmp_path):
 
 
 def test_a_record_from_before_the_inlier_schedule_and_the_landmark_points_reads_as_it_ran(tmp_path):
-    """evaluation.json written before solver.refine_threshold_factors and landmarks: its runs re-selected the inliers
-    at the RANSAC threshold only, on the SfM points, so the record resolves to [] and sfm (its figures come out
-    again), while new runs get the schedule."""
+    """evaluation.json written before solver.refine_threshold_factors, ransac_samplers and landmarks: its runs
+    re-selected the inliers at the RANSAC threshold only, after one PROSAC, on the SfM points, so the record resolves
+    to [], [prosac] and sfm (its figures come out again), while new runs get the schedule."""
     recorded = _recorded(tmp_path).to_dict()
-    del recorded["solver"]["refine_threshold_factors"], recorded["landmarks"]
+    del recorded["solver"]["refine_threshold_factors"], recorded["landmarks"], recorded["solver"]["ransac_samplers"]
     (tmp_path / SETTINGS_FILE).write_text(json.dumps(recorded))
     assert resolve_settings(tmp_path).solver.refine_threshold_factors == []
+    assert resolve_settings(tmp_path).solver.ransac_samplers == ["prosac"]  # one PROSAC, as every run before the key
+    both = resolve_settings(tmp_path, requested_settings(
+        _localize_cfg(tmp_path, "solver.ransac_samplers=[prosac,uniform]")))
+    assert both.solver.ransac_samplers == ["prosac", "uniform"] and both.solver.refine_threshold_factors == []
     assert resolve_settings(tmp_path).landmarks == "sfm"
     assert resolve_settings(tmp_path, {"landmarks": "retriangulated"}).landmarks == "retriangulated"
     assert list(SolverConfig().refine_threshold_factors) == [4.0, 3.0, 2.0, 1.5]

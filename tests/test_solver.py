@@ -261,6 +261,10 @@ def _unit(v):
         ({"ransac_iterations": 0}, "ransac_iterations"),
         ({"refine_threshold_factors": [2.0, 3.0]}, "refine_threshold_factors"),
         ({"refine_threshold_factors": [0.5]}, "refine_threshold_factors"),
+        ({"ransac_samplers": []}, "ransac_samplers"),
+        ({"ransac_samplers": ["prosac", "prosac"]}, "ransac_samplers"),
+        ({"ransac_samplers": ["magsac"]}, "ransac_samplers"),
+        ({"ransac_samplers": "uniform"}, "ransac_samplers"),
     ],
 )
 def test_bad_config_raises(changes, match):
@@ -333,3 +337,44 @@ def test_wider_inlier_thresholds_recover_the_near_landmarks_a_far_fitting_pose_m
         results[len(factors)] = (pose_error(R, t, np.eye(3), np.zeros(3))[1], inliers.sum())
     assert results[0][0] > 0.1 and results[0][1] == far  # the rounds at the threshold alone stay on the far fit
     assert results[4][0] < 0.02 and results[4][1] == far + near
+
+
+def decoy_problem(rng, true_n=60, decoy_n=35, noise_n=20):
+    """A camera whose 60 true matches have low peaks (v in [0.35, 0.6]) and 35 confident false detections (v in
+    [0.8, 1]) that agree with each other: the same landmarks seen from a pose 67 cm away (a repeated structure),
+    plus 20 random ones. Returns the true (R, t), uv, xyz and the peaks."""
+    R, t = random_pose(rng)
+    num = true_n + decoy_n + noise_n
+    pixels = rng.uniform([0, 0], (WIDTH, HEIGHT), (num, 2))
+    rays = np.concatenate([pixels, np.ones((num, 1))], 1) @ np.linalg.inv(K).T
+    xyz = (rays * rng.uniform(2.0, 10.0, num)[:, None] - t) @ R
+    uv = pixels + rng.normal(0.0, 1.0, pixels.shape)
+    decoys = slice(true_n, true_n + decoy_n)
+    uv[decoys] = project(xyz[decoys], R, t + np.array([0.6, 0.0, 0.3]), K)[0] + rng.normal(0.0, 1.0, (decoy_n, 2))
+    uv[true_n + decoy_n:] = rng.uniform([0, 0], (WIDTH, HEIGHT), (noise_n, 2))
+    peak = np.concatenate([rng.uniform(0.35, 0.6, true_n), rng.uniform(0.8, 1.0, decoy_n),
+                           rng.uniform(0.3, 0.5, noise_n)])
+    return R, t, uv, xyz, peak
+
+
+def test_a_uniform_sampler_after_prosac_finds_the_pose_that_confident_false_detections_hide():
+    """The seed-9 failure: PROSAC draws from the confident decoys first, finds their consistent 35 and stops; a second,
+    uniform run finds the 60 true matches, and the solver keeps the pose with more inliers."""
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        R, t, uv, xyz, peak = decoy_problem(rng)
+        prosac = solve_pose(uv, xyz, K, peak**2, SolverConfig(ransac_samplers=["prosac"]))
+        both = solve_pose(uv, xyz, K, peak**2, SolverConfig(ransac_samplers=["prosac", "uniform"]))
+        assert prosac.success and pose_error(prosac.R, prosac.t, R, t)[1] > 0.3
+        assert both.success and pose_error(both.R, both.t, R, t)[1] < 0.02
+        assert both.num_inliers > prosac.num_inliers and both.inliers[:60].mean() > 0.95
+        assert both.timings["ransac"] > 0 and both.timings["refine"] > 0
+
+
+def test_samplers_keep_the_pose_with_the_most_inliers_whatever_their_order():
+    rng = np.random.default_rng(1)
+    R, t, uv, xyz, peak = decoy_problem(rng)
+    a = solve_pose(uv, xyz, K, peak**2, SolverConfig(ransac_samplers=["prosac", "uniform"]))
+    b = solve_pose(uv, xyz, K, peak**2, SolverConfig(ransac_samplers=["uniform", "prosac"]))
+    np.testing.assert_array_equal(a.inliers, b.inliers)
+    np.testing.assert_allclose(a.t, b.t, atol=1e-9)

@@ -14,6 +14,10 @@ ransac_threshold_px: 4.0     # inlier threshold, pixels of the network input ima
 ransac_threshold_deg: null   # if set, an angular threshold instead (degrees)
 ransac_iterations: 10000
 confidence: 0.9999
+# one robust estimation per sampler, each refined, the pose with the most inliers kept: [prosac] (paper) or
+# [prosac, uniform], a second, plain RANSAC that samples past confident false detections agreeing with each other
+# (sldstar.localization.solver)
+ransac_samplers: [prosac]
 ransac_local_optimization: false  # USAC's own local optimisation (slower; our refinement follows anyway)
 refine: true
 refine_loss: huber           # huber | cauchy | l2

@@ -15,6 +15,12 @@ and the solver uses them twice, as the paper does:
    Locally Optimized RANSAC", BMVC 2012). A minimal-sample pose can fit the far landmarks and miss the near
    ones by more than the threshold; refined on the far ones alone, it stays where it is.
 
+``ransac_samplers`` (not in the paper) runs the robust estimation once per sampler given, each followed by the
+refinement, and keeps the pose with the most inliers (ties: the larger sum of inlier weights). PROSAC alone can
+settle on a wrong pose when the highest-weighted detections are confident false ones that agree with each other
+(a repeated structure seen from where no training camera stood): its progressive sampling stops before it draws
+from the lower-weighted true detections, whatever the iteration budget. A second, uniform run samples those too.
+
 ``method="official"`` runs the official 3dv24 baseline instead (weighted-sampling P3P RANSAC in bearing
 space + scipy refinement, :mod:`sldstar.localization.p3p_official`). ``method="poselib"`` uses
 PoseLib's LO-RANSAC with progressive sampling when the optional ``poselib`` package is installed.
@@ -37,6 +43,9 @@ from sldstar.geometry import bearings, is_rotation, project, se3_exp
 from sldstar.localization import p3p_official
 
 SOLVER_METHODS = ("prosac", "poselib", "official")
+#: How a RANSAC run draws its minimal samples: "prosac" from the top of the weight order (the paper), "uniform"
+#: from all matches alike (plain RANSAC).
+RANSAC_SAMPLERS = ("prosac", "uniform")
 REFINE_LOSSES = ("huber", "cauchy", "l2")
 # A pose from fewer correspondences is not determined (P3P has up to 4 solutions).
 MIN_CORRESPONDENCES = 4
@@ -73,6 +82,8 @@ class SolverConfig:
             converted through the mean focal length: px = f * tan(deg).
         ransac_iterations: maximum RANSAC iterations ("prosac", "poselib").
         confidence: RANSAC success probability for the adaptive stop ("prosac", "poselib").
+        ransac_samplers: one robust estimation per sampler of RANSAC_SAMPLERS, in this order, the pose with the
+            most inliers kept (module docstring) ("prosac", "poselib"); ["prosac"]: the paper's single PROSAC.
         ransac_local_optimization: OpenCV USAC inner local optimisation ("prosac"). Off by default: on
             synthetic benchmarks it triples the RANSAC time without changing the refined pose, since
             :func:`refine_pose_weighted` re-optimises on the inliers anyway.
@@ -98,6 +109,7 @@ class SolverConfig:
     ransac_threshold_deg: float | None = None
     ransac_iterations: int = 10000
     confidence: float = 0.9999
+    ransac_samplers: list[str] = field(default_factory=lambda: ["prosac"])
     ransac_local_optimization: bool = False
     weight_exponent: float = 2.0
     refine: bool = True
@@ -133,6 +145,11 @@ class SolverConfig:
         if self.ransac_threshold_deg is not None and not 0 < self.ransac_threshold_deg < 90:
             raise SolverInputError(f"solver.ransac_threshold_deg must be in (0, 90), "
                                    f"got {self.ransac_threshold_deg}")
+        samplers = self.ransac_samplers
+        if (isinstance(samplers, str) or not len(samplers) or len(set(samplers)) != len(samplers)
+                or not set(samplers) <= set(RANSAC_SAMPLERS)):
+            raise SolverInputError(f"solver.ransac_samplers must be a list of distinct samplers of {RANSAC_SAMPLERS} "
+                                   f"(e.g. [prosac] or [prosac, uniform]), got {samplers!r}")
         if not 0 < self.confidence < 1:
             raise SolverInputError(f"solver.confidence must be in (0, 1), got {self.confidence}")
         if not self.weight_exponent >= 0:
@@ -333,11 +350,12 @@ class _SolverFailure(Exception):
     pass
 
 
-def _ransac_opencv_prosac(uv: np.ndarray, xyz: np.ndarray, K: np.ndarray, threshold_px: float,
-                          cfg: SolverConfig):
-    """OpenCV USAC with the PROSAC sampler; the matches must already be sorted by weight, descending."""
+def _ransac_opencv(uv: np.ndarray, xyz: np.ndarray, K: np.ndarray, threshold_px: float, cfg: SolverConfig,
+                   sampler: str = "prosac"):
+    """OpenCV USAC with the PROSAC or the uniform sampler; for PROSAC the matches must already be sorted by weight,
+    descending."""
     params = cv2.UsacParams()
-    params.sampler = cv2.SAMPLING_PROSAC
+    params.sampler = cv2.SAMPLING_PROSAC if sampler == "prosac" else cv2.SAMPLING_UNIFORM
     params.threshold = threshold_px
     params.maxIterations = int(cfg.ransac_iterations)
     params.confidence = float(cfg.confidence)
@@ -358,14 +376,15 @@ def _ransac_opencv_prosac(uv: np.ndarray, xyz: np.ndarray, K: np.ndarray, thresh
 
 
 def _ransac_poselib(uv: np.ndarray, xyz: np.ndarray, K: np.ndarray, threshold_px: float,
-                    cfg: SolverConfig):
-    """PoseLib LO-RANSAC with progressive (PROSAC) sampling; matches sorted by weight, descending."""
+                    cfg: SolverConfig, sampler: str = "prosac"):
+    """PoseLib LO-RANSAC with progressive (PROSAC) or uniform sampling; for PROSAC the matches sorted by weight,
+    descending."""
     import poselib  # optional dependency, checked by SolverConfig.validate
 
     camera = {"model": "PINHOLE", "params": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]}
     ransac_options = {"max_reproj_error": threshold_px, "max_iterations": int(cfg.ransac_iterations),
                       "success_prob": float(cfg.confidence), "seed": int(cfg.seed),
-                      "progressive_sampling": True}
+                      "progressive_sampling": sampler == "prosac"}
     try:
         pose, info = poselib.estimate_absolute_pose(list(uv), list(xyz), camera, ransac_options, {})
     except Exception as error:  # noqa: BLE001 - any library error is a solver failure, not a crash
@@ -440,23 +459,12 @@ def solve_pose(uv_D2, xyz_D3, K, weights_D, cfg: SolverConfig | None = None) -> 
 
     timings = {"ransac": 0.0, "refine": 0.0}
     threshold = ransac_threshold_px(cfg, K)
-    start = time.perf_counter()
-    try:
+    try:  # both paths record their own RANSAC and refinement times
         if cfg.method == "official":
             R, t, inliers_s = _solve_official(uv_s, xyz_s, K, weights, cfg, timings)
         else:
-            ransac = _ransac_opencv_prosac if cfg.method == "prosac" else _ransac_poselib
-            R, t, inliers_s = ransac(uv_s, xyz_s, K, threshold, cfg)
-            timings["ransac"] = time.perf_counter() - start
-            start = time.perf_counter()
-            if cfg.refine:
-                R, t, inliers_s = _refine_reselecting(R, t, uv_s, xyz_s, K, weights, inliers_s, threshold, cfg)
-            else:
-                inliers_s = reprojection_errors(R, t, uv_s, xyz_s, K) < threshold
-            timings["refine"] = time.perf_counter() - start
+            R, t, inliers_s = _estimate_and_refine(uv_s, xyz_s, K, weights, threshold, cfg, timings)
     except _SolverFailure as failure:
-        if cfg.method != "official":  # the official path records its own RANSAC time
-            timings["ransac"] = time.perf_counter() - start
         return _failure(num, str(failure), timings)
 
     if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and is_rotation(R)):
@@ -467,6 +475,36 @@ def solve_pose(uv_D2, xyz_D3, K, weights_D, cfg: SolverConfig | None = None) -> 
     inliers[order] = inliers_s
     return PoseResult(success=True, R=R, t=t, inliers=inliers, num_inliers=int(inliers.sum()), reason="",
                       timings=timings)
+
+
+def _estimate_and_refine(uv: np.ndarray, xyz: np.ndarray, K: np.ndarray, weights: np.ndarray, threshold: float,
+                         cfg: SolverConfig, timings: dict):
+    """One robust estimation per sampler of ``cfg.ransac_samplers``, each refined; the pose with the most inliers
+    (ties: the larger sum of inlier weights, then the earlier sampler). Adds to ``timings``; raises _SolverFailure
+    with the first sampler's reason when none finds a pose."""
+    ransac = _ransac_opencv if cfg.method == "prosac" else _ransac_poselib
+    best, best_score, failure = None, None, None
+    for sampler in cfg.ransac_samplers:
+        start = time.perf_counter()
+        try:
+            R, t, inliers = ransac(uv, xyz, K, threshold, cfg, sampler)
+        except _SolverFailure as err:
+            failure = failure or err
+            continue
+        finally:
+            timings["ransac"] += time.perf_counter() - start
+        start = time.perf_counter()
+        if cfg.refine:
+            R, t, inliers = _refine_reselecting(R, t, uv, xyz, K, weights, inliers, threshold, cfg)
+        else:
+            inliers = reprojection_errors(R, t, uv, xyz, K) < threshold
+        timings["refine"] += time.perf_counter() - start
+        score = (int(inliers.sum()), float(weights[inliers].sum()))
+        if best_score is None or score > best_score:
+            best, best_score = (R, t, inliers), score
+    if best is None:
+        raise failure
+    return best
 
 
 def _refine_reselecting(R: np.ndarray, t: np.ndarray, uv: np.ndarray, xyz: np.ndarray, K: np.ndarray,
