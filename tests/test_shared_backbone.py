@@ -82,9 +82,9 @@ def test_cpu_reference_trains_all_its_landmarks_as_one_head_of_the_shared_backbo
         assert cfg.model.architecture == architecture and "num_heads" not in cfg.model
 
 
-def test_the_quickstart_trains_one_head_of_1000_for_16_epochs_with_the_cast_and_the_wider_jitter():
+def test_the_quickstart_trains_one_head_of_1000_for_20_epochs_with_the_cast_and_the_wider_jitter():
     """`python src/train.py`: all 1000 landmarks of the synthetic scene's ordered set as one head on the shared
-    backbone, 16 epochs with the lr halved after 10, validated every other epoch, augmentation=colour_views; the
+    backbone, 20 epochs with the lr halved after 13, validated every other epoch, augmentation=colour_views; the
     quickstart before (two independent networks of 500, 8 epochs) is experiment=cpu_ensemble, and cpu_reference is
     the quickstart trained longer."""
     quick = compose_config("train", [])
@@ -92,7 +92,7 @@ def test_the_quickstart_trains_one_head_of_1000_for_16_epochs_with_the_cast_and_
     assert quick.scene.num_landmarks == quick.ensemble.landmarks_per_member == 1000
     jitter = (quick.data.colour_stops, quick.data.rotation_range, list(quick.data.focal_range))
     assert jitter == (1.0, 0.3, [0.75, 1.33])
-    assert (quick.trainer.max_epochs, quick.optim.lr_step_epochs, quick.trainer.check_val_every_n_epoch) == (16, 10, 2)
+    assert (quick.trainer.max_epochs, quick.optim.lr_step_epochs, quick.trainer.check_val_every_n_epoch) == (20, 13, 2)
     assert quick.backbone.pretrained == "imagenet"
     ref = compose_config("train", ["experiment=cpu_reference"])
     for key in ("model", "ensemble", "data", "backbone", "scene"):  # cpu_reference changes the schedule and solver only

@@ -3,7 +3,7 @@
 # SLD* networks of 500 landmarks (its ordered set of 1000, scene.num_landmarks) at 640x352, 8 epochs each, with the
 # colour cast and the wider view jitter (augmentation=colour_views). Every CPU setting below is shared by the CPU
 # experiments: `experiment=quickstart` (the default) trains the same 1000 landmarks as one head of the shared
-# backbone for 16 epochs, `experiment=cpu_reference` for 34. The quick variants of the paper's ablations
+# backbone for 20 epochs, `experiment=cpu_reference` for 34. The quick variants of the paper's ablations
 # (`ablation=partition`, `ensemble`, `capacity`, `visibility`, `weight_exponent`, `architecture`) train independent
 # networks on this experiment, as the paper's ensembles are. Per training step the cost hardly depends on the image
 # size or on the number of landmarks (the network sees 64 px patches), so the CPU experiments keep the full

@@ -2,7 +2,7 @@
 # The configuration whose accuracy we track on CPU: the quickstart (640x352, 64 px patches, ImageNet-initialised
 # EfficientNet-Lite0 with the cheaper stride surgery, the focal loss, 1-cell heatmaps, quadratic sub-pixel peaks,
 # 1000 landmarks as one head on the backbone, validated every other epoch, the colour cast and the wider view jitter)
-# trained for 34 epochs instead of 16, the learning rate halved after 22: 12-13 minutes on this project's faster
+# trained for 34 epochs instead of 20, the learning rate halved after 22: 12-13 minutes on this project's faster
 # 2-core host, 22-30 on the slower.
 # Each value was chosen on the val sessions; the overrides that give the recipes before are in docs/cpu_training.md
 # (one head of 300 and two heads of 150 at its top; two independent networks in "The recipe before: two independent

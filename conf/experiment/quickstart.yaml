@@ -2,7 +2,7 @@
 # The default of `python src/train.py`: the CPU settings of experiment=cpu_ensemble (the synthetic scene at 640x352,
 # ImageNet weights, the focal loss, 64 px patches, the colour cast and the wider view jitter, quadratic peaks,
 # detections refined across input scales, the re-triangulated landmark points) with the scene's 1000 landmarks as
-# one head on the shared backbone, 16 epochs. Shows a working localizer (every stage: generation, preparation,
+# one head on the shared backbone, 20 epochs. Shows a working localizer (every stage: generation, preparation,
 # training, evaluation) in under 20 minutes on 2 CPU cores; `experiment=cpu_reference` trains the same network for
 # 34 epochs, `experiment=cpu_ensemble` the paper's two independent networks of 500 for 8 epochs each.
 defaults:
@@ -10,12 +10,13 @@ defaults:
   # one head of 1000 for 16 epochs against two networks of 500 for 8 each (the quickstart before, cpu_ensemble), under
   # a rule written before the runs: on the far val sessions of seeds 9, 8, 14, 15 (one training each) 100 / 240 /
   # 357.5 summed points within 1 / 2 / 5 cm-deg against 92.5 / 197.5 / 320, in 0.95 times the job time
-  # (docs/cpu_training.md, "The quickstart")
+  # (docs/cpu_training.md, "The quickstart"); 20 epochs against 16 under a second rule on the same sessions: 140 / 267.5 /
+  # 365 against 100 / 240 / 357.5
   - override /model: sldstar_shared
   - override /ensemble: 1000x1
 optim:
-  lr_step_epochs: 10         # halved once after 0.65 of the budget, as cpu_reference (22 of 34)
+  lr_step_epochs: 13         # halved once after 0.65 of the budget, as cpu_reference (22 of 34)
 trainer:
-  max_epochs: 16
+  max_epochs: 20
   # 16 val images every other epoch (cpu_reference's reason: the best epochs are the last ones); last.ckpt every epoch
   check_val_every_n_epoch: 2
