@@ -343,12 +343,7 @@ def decoy_problem(rng, true_n=60, decoy_n=35, noise_n=20):
     """A camera whose 60 true matches have low peaks (v in [0.35, 0.6]) and 35 confident false detections (v in
     [0.8, 1]) that agree with each other: the same landmarks seen from a pose 67 cm away (a repeated structure),
     plus 20 random ones. Returns the true (R, t), uv, xyz and the peaks."""
-    R, t = random_pose(rng)
-    num = true_n + decoy_n + noise_n
-    pixels = rng.uniform([0, 0], (WIDTH, HEIGHT), (num, 2))
-    rays = np.concatenate([pixels, np.ones((num, 1))], 1) @ np.linalg.inv(K).T
-    xyz = (rays * rng.uniform(2.0, 10.0, num)[:, None] - t) @ R
-    uv = pixels + rng.normal(0.0, 1.0, pixels.shape)
+    R, t, uv, xyz, _, _ = make_problem(rng, true_n + decoy_n + noise_n, outlier_fraction=0.0)
     decoys = slice(true_n, true_n + decoy_n)
     uv[decoys] = project(xyz[decoys], R, t + np.array([0.6, 0.0, 0.3]), K)[0] + rng.normal(0.0, 1.0, (decoy_n, 2))
     uv[true_n + decoy_n:] = rng.uniform([0, 0], (WIDTH, HEIGHT), (noise_n, 2))

@@ -351,7 +351,7 @@ class _SolverFailure(Exception):
 
 
 def _ransac_opencv(uv: np.ndarray, xyz: np.ndarray, K: np.ndarray, threshold_px: float, cfg: SolverConfig,
-                   sampler: str = "prosac"):
+                   sampler: str):
     """OpenCV USAC with the PROSAC or the uniform sampler; for PROSAC the matches must already be sorted by weight,
     descending."""
     params = cv2.UsacParams()
@@ -376,7 +376,7 @@ def _ransac_opencv(uv: np.ndarray, xyz: np.ndarray, K: np.ndarray, threshold_px:
 
 
 def _ransac_poselib(uv: np.ndarray, xyz: np.ndarray, K: np.ndarray, threshold_px: float,
-                    cfg: SolverConfig, sampler: str = "prosac"):
+                    cfg: SolverConfig, sampler: str):
     """PoseLib LO-RANSAC with progressive (PROSAC) or uniform sampling; for PROSAC the matches sorted by weight,
     descending."""
     import poselib  # optional dependency, checked by SolverConfig.validate
