@@ -98,6 +98,7 @@ def test_the_quickstart_trains_one_head_of_1000_for_20_epochs_with_the_cast_and_
     for key in ("model", "ensemble", "data", "backbone", "scene"):  # cpu_reference changes the schedule and solver only
         assert ref[key] == quick[key], key
     assert ref.optim.loss == quick.optim.loss == "focal"
+    assert ref.solver.ransac_samplers == quick.solver.ransac_samplers == ["prosac", "uniform"]
 
 
 def test_cpu_ensemble_trains_two_independent_networks_of_500_for_8_epochs():
@@ -107,7 +108,10 @@ def test_cpu_ensemble_trains_two_independent_networks_of_500_for_8_epochs():
     assert (ens.ensemble.name, ens.model.architecture, "num_heads" in ens.model) == ("500x2", "sldstar", False)
     assert (ens.trainer.max_epochs, ens.optim.lr_step_epochs, ens.trainer.check_val_every_n_epoch) == (8, 40, 1)
     quick = compose_config("train", [])
-    assert (ens.data, ens.solver, ens.backbone) == (quick.data, quick.solver, quick.backbone)
+    assert (ens.data, ens.backbone) == (quick.data, quick.backbone)
+    # the solver too, but for the quickstart's second, uniform RANSAC (cpu_ensemble keeps the paper's one PROSAC)
+    assert ens.solver.ransac_samplers == ["prosac"] and quick.solver.ransac_samplers == ["prosac", "uniform"]
+    assert {**ens.solver, "ransac_samplers": None} == {**quick.solver, "ransac_samplers": None}
     before = compose_config("train", ["experiment=cpu_ensemble", "ensemble=150x2", "augmentation=official"])
     assert (before.ensemble.landmarks_per_member, before.data.colour_stops, before.data.rotation_range) == (150, 0, 0.1)
     # the tiny test scene keeps its own ordered set

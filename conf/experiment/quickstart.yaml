@@ -20,3 +20,10 @@ trainer:
   max_epochs: 20
   # 16 val images every other epoch (cpu_reference's reason: the best epochs are the last ones); last.ckpt every epoch
   check_val_every_n_epoch: 2
+solver:
+  # a plain RANSAC after PROSAC, the pose with more inliers kept (not in the paper; the solver group's [prosac] is the
+  # paper's): adopted under the rule written before its val runs, met on the 20-epoch trainings' far val sessions of
+  # seeds 9 / 8 / 14 / 15 (140 / 267.5 / 367.5 summed points within 1 / 2 / 5 cm-deg against 140 / 267.5 / 365; the
+  # default val sessions of seeds 0 / 9 / 18 / 19 / 21 and cpu_reference's of 20 / 11 / 12 unchanged). 1-7 ms a query
+  # image here (docs/cpu_training.md, "A uniform RANSAC after PROSAC")
+  ransac_samplers: [prosac, uniform]

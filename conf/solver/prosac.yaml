@@ -16,7 +16,7 @@ ransac_iterations: 10000
 confidence: 0.9999
 # one robust estimation per sampler, each refined, the pose with the most inliers kept: [prosac] (paper) or
 # [prosac, uniform], a second, plain RANSAC that samples past confident false detections agreeing with each other
-# (sldstar.localization.solver)
+# (sldstar.localization.solver; the quickstart's and cpu_reference's: conf/experiment/quickstart.yaml)
 ransac_samplers: [prosac]
 ransac_local_optimization: false  # USAC's own local optimisation (slower; our refinement follows anyway)
 refine: true
