@@ -2,9 +2,10 @@
 # The default of `python src/train.py`: the CPU settings of experiment=cpu_ensemble (the synthetic scene at 640x352,
 # ImageNet weights, the focal loss, 64 px patches, the colour cast and the wider view jitter, quadratic peaks,
 # detections refined across input scales, the re-triangulated landmark points) with the scene's 1000 landmarks as
-# one head on the shared backbone, 20 epochs. Shows a working localizer (every stage: generation, preparation,
-# training, evaluation) in under 20 minutes on 2 CPU cores; `experiment=cpu_reference` trains the same network for
-# 34 epochs, `experiment=cpu_ensemble` the paper's two independent networks of 500 for 8 epochs each.
+# one head on the shared backbone, 20 epochs, and a second, uniform RANSAC after PROSAC (below). Shows a working
+# localizer (every stage: generation, preparation, training, evaluation) in under 20 minutes on 2 CPU cores;
+# `experiment=cpu_reference` trains the same network for 34 epochs, `experiment=cpu_ensemble` the paper's two
+# independent networks of 500 for 8 epochs each.
 defaults:
   - cpu_ensemble
   # one head of 1000 for 16 epochs against two networks of 500 for 8 each (the quickstart before, cpu_ensemble), under
@@ -24,6 +25,6 @@ solver:
   # a plain RANSAC after PROSAC, the pose with more inliers kept (not in the paper; the solver group's [prosac] is the
   # paper's): adopted under the rule written before its val runs, met on the 20-epoch trainings' far val sessions of
   # seeds 9 / 8 / 14 / 15 (140 / 267.5 / 367.5 summed points within 1 / 2 / 5 cm-deg against 140 / 267.5 / 365; the
-  # default val sessions of seeds 0 / 9 / 18 / 19 / 21 and cpu_reference's of 20 / 11 / 12 unchanged). 1-7 ms a query
-  # image here (docs/cpu_training.md, "A uniform RANSAC after PROSAC")
+  # default val sessions of seeds 0 / 9 / 18 / 19 / 21 and cpu_reference's of 20 / 11 / 12 unchanged). 1-9 ms more a
+  # query image here (docs/cpu_training.md, "A uniform RANSAC after PROSAC")
   ransac_samplers: [prosac, uniform]
