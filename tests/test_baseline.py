@@ -165,16 +165,28 @@ def test_report_puts_baseline_rows_beside_ensemble_rows(tmp_path):
     runs = {"sld": {"recall_5cm_5deg": 0.5, "median_trans_err_cm": 4.0, "median_rot_err_deg": 1.0,
                     "time_per_image_s": 0.3, "model_size_mb": 15.0},
             "sift": {"method": baseline.METHOD, "recall_5cm_5deg": 1.0, "median_trans_err_cm": 0.1,
-                     "median_rot_err_deg": 0.02, "time_per_image_s": 2.0, "map_size_mb": 120.0}}
+                     "median_rot_err_deg": 0.02, "time_per_image_s": 2.0, "map_size_mb": 120.0},
+            "public": {"recall_5cm_5deg": 0.6, "median_trans_err_cm": 3.0, "median_rot_err_deg": 0.8,
+                       "time_per_image_s": 1.2, "model_size_mb": 15.0}}
+    architectures = {"sld": "sldstar", "sift": "sldstar", "public": "sld_public"}
     for name, metrics in runs.items():
         run = tmp_path / name
         (run / ".hydra").mkdir(parents=True)
         (run / ".hydra" / "overrides.yaml").write_text("[]\n")
-        (run / ".hydra" / "config.yaml").write_text("scene:\n  name: synthetic\n")
+        (run / ".hydra" / "config.yaml").write_text(
+            f"scene:\n  name: synthetic\nmodel:\n  architecture: {architectures[name]}\n")
         (run / "metrics.json").write_text(json.dumps(metrics))
-    md, csv_text = methods_table(collect([tmp_path / "sld", tmp_path / "sift"]))
+    md, csv_text = methods_table(collect([tmp_path / "sld", tmp_path / "sift", tmp_path / "public"]))
     rows = [line.split(" | ") for line in md.splitlines()[2:]]
-    assert [r[0].strip("| ") for r in rows] == ["SLD*", baseline.METHOD]  # SLD* first within a scene
-    assert rows[0][-1].strip(" |") == "15" and rows[1][-1].strip(" |") == "120"  # size: weights vs map
-    assert rows[1][3] == "100.0" and rows[0][-2].strip() == "–"  # no CPU time measured for the ensemble
+    # SLD* first within a scene; a trained public SLD is named by its architecture, not as SLD*
+    assert [r[0].strip("| ") for r in rows] == ["SLD*", "SLD (public)", baseline.METHOD]
+    assert rows[0][-1].strip(" |") == "15" and rows[2][-1].strip(" |") == "120"  # size: weights vs map
+    assert rows[2][3] == "100.0" and rows[0][-2].strip() == "–"  # no CPU time measured for the ensemble
     assert csv_text.splitlines()[0].startswith("method,scene,job,recall_5cm_5deg")
+
+
+def test_every_detector_architecture_has_a_method_name_in_the_report():
+    from sldstar.models.detectors import DETECTORS
+    from sldstar.pipelines.report import ARCHITECTURE_METHODS
+
+    assert set(ARCHITECTURE_METHODS) == set(DETECTORS)

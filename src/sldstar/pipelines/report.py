@@ -204,8 +204,11 @@ def _cell(job: Job, key: str, scale: float) -> str:
     return _fmt((job.metrics or {}).get(key), scale) + mark
 
 
-#: The trained ensembles' metrics.json has no ``method``: they are this method.
+#: The trained ensembles' metrics.json has no ``method``: their method is named by their ``model.architecture``
+#: (the keys of sldstar.models.detectors.DETECTORS; tests/test_baseline.py keeps the two equal).
 ENSEMBLE_METHOD = "SLD*"
+ARCHITECTURE_METHODS = {"sldstar": ENSEMBLE_METHOD, "sldstar_shared": ENSEMBLE_METHOD, "sld_public": "SLD (public)",
+                        "sld": "SLD (ResNet-18)"}
 METHOD_COLUMNS = [("recall_5cm_5deg", "5cm/5° (%)", 100.0), ("median_trans_err_cm", "med. trans (cm)", 1.0),
                   ("median_rot_err_deg", "med. rot (°)", 1.0), ("time_per_image_s", "time/img (s)", 1.0),
                   # CPU seconds per query where the localizer measures them (the baseline): wall time on a shared
@@ -214,7 +217,11 @@ METHOD_COLUMNS = [("recall_5cm_5deg", "5cm/5° (%)", 100.0), ("median_trans_err_
 
 
 def method_of(job: Job) -> str:
-    return (job.metrics or {}).get("method", ENSEMBLE_METHOD)
+    """The localizer's own ``method`` (the SIFT baseline), else the trained ensemble's architecture's method."""
+    if "method" in (job.metrics or {}):
+        return job.metrics["method"]
+    architecture = (job.config.get("model") or {}).get("architecture", "sldstar")
+    return ARCHITECTURE_METHODS.get(architecture, architecture)
 
 
 def scene_of(job: Job) -> str:
