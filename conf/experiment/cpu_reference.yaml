@@ -3,7 +3,7 @@
 # EfficientNet-Lite0 with the cheaper stride surgery, the focal loss, 1-cell heatmaps, quadratic sub-pixel peaks,
 # 1000 landmarks as one head on the backbone, validated every other epoch, the colour cast and the wider view jitter)
 # trained for 34 epochs instead of 20, the learning rate halved after 22: 12-13 minutes on this project's faster
-# 2-core host, 22-30 on the slower.
+# 2-core host, 21-33 on the slower (from an empty scene folder; docs/cpu_training.md).
 # Each value was chosen on the val sessions; the overrides that give the recipes before are in docs/cpu_training.md
 # (one head of 300 and two heads of 150 at its top; two independent networks in "The recipe before: two independent
 # networks").
@@ -24,7 +24,8 @@ trainer:
   max_epochs: 34
   # validated every other epoch as the quickstart (16 val images, about 5 s): the best epoch of every cpu_reference
   # training so far was one of the last 9, so best.ckpt still comes from the even epochs at the end (last.ckpt is
-  # saved every epoch). With the 34 epochs the job from an empty scene folder fits 30 minutes at this host's usual speed.
+  # saved every epoch). With the 34 epochs the job from an empty scene folder fits 30 minutes at a host's usual
+  # speed, not in a slow spell (seed 22: 33.4 min at 1.0-1.6 steps a second).
   # per job, a guard against a stalled machine, not a budget: 34 epochs take about 25 min here, more while anything
   # else shares the cores. Not in the ensemble key; done.json records a member it stopped, and a rerun with a larger
   # guard trains it on.
