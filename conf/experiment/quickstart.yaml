@@ -3,7 +3,8 @@
 # ImageNet weights, the focal loss, 64 px patches, the colour cast and the wider view jitter, quadratic peaks,
 # detections refined across input scales, the re-triangulated landmark points) with the scene's 1000 landmarks as
 # one head on the shared backbone, 20 epochs, and a second, uniform RANSAC after PROSAC (below). Shows a working
-# localizer (every stage: generation, preparation, training, evaluation) in under 20 minutes on 2 CPU cores;
+# localizer (every stage: generation, preparation, training, evaluation) in about 20 minutes on 2 CPU cores (12-21
+# measured, as fast as the host is: docs/cpu_training.md, "The quickstart");
 # `experiment=cpu_reference` trains the same network for 34 epochs, `experiment=cpu_ensemble` the paper's two
 # independent networks of 500 for 8 epochs each.
 defaults:
