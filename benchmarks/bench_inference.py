@@ -12,7 +12,9 @@ solver.window=5 changes one). Network time per image: the median over --rounds r
 networks on the same --timing-images test images in turn, so a busy machine slows all of them alike; the ratio is
 against eager PyTorch float32 in the same run. Agreement with eager float32: detections (the same landmarks detected,
 median / max sub-pixel offset of the common ones) and poses (the same images localized, largest rotation and
-translation difference between the two estimates). Prints a markdown table with the machine and this command.
+translation difference between the two estimates). Eager float32 runs channels-last (the default, Ensemble); the
+row "float32 contiguous" times it in the NCHW layout too, its detections compared (its poses are not solved).
+Prints a markdown table with the machine and this command.
 
 --random: randomly initialised networks (speed does not depend on the weights), sequential vs batched members, and
 detection and solving on heatmaps that carry one Gaussian peak per visible landmark at its true projection plus
@@ -85,23 +87,31 @@ def trained_ensemble_table(a, argv) -> None:
         check_runtime(runtime, precision)
     if runtimes[0] != ("torch", "float32"):
         runtimes.insert(0, ("torch", "float32"))  # the baseline of every ratio
+    # (runtime, precision, channels_last): eager float32 also in the contiguous NCHW layout, what channels-last
+    # eager inference (Ensemble's default) is measured against
+    rows = [(r, p, True) for r, p in runtimes]
+    rows.insert(1, ("torch", "float32", False))
     settings = resolve_settings(ensemble_dir, overrides_from_dotlist(a.override))
     detection = detection_settings(settings)  # the pipeline's predictions-cache key
     scene, downsample = ensemble_scene(ensemble_dir)
     frames = scene.split_indices("test")
     work = Path(tempfile.mkdtemp(prefix="bench_inference-"))
     results = {}
-    for runtime, precision in runtimes:  # accuracy on the whole test split (and the exports, made once, untimed)
-        print(f"{runtime} {precision}: localizing {len(frames)} test images", file=sys.stderr, flush=True)
-        out = work / f"{runtime}-{precision}"
+    for runtime, precision, channels_last in rows:  # accuracy on the whole test split (exports made once, untimed)
+        label = precision if channels_last or runtime != "torch" else f"{precision} contiguous"
+        print(f"{runtime} {label}: localizing {len(frames)} test images", file=sys.stderr, flush=True)
+        out = work / f"{runtime}-{label.replace(' ', '-')}"
         with contextlib.redirect_stdout(sys.stderr):  # the exporter's and the evaluation's own messages
-            ensemble = Ensemble.from_dir(ensemble_dir, "cpu", runtime, precision)
+            ensemble = Ensemble.from_dir(ensemble_dir, "cpu", runtime, precision, channels_last)
             pred = predict(ensemble, ensemble_dir, scene, frames, detection, "sequential", downsample,
                            use_cache=False, progress=False)
-            metrics = evaluate_ensemble(ensemble_dir, settings, out_dir=out, device="cpu", progress=False,
-                                        runtime=runtime, precision=precision)
-        results[runtime, precision] = {"ensemble": ensemble, "pred": pred, "metrics": metrics,
-                                       "poses": read_poses(out / "poses.txt"), "times": []}
+            if channels_last:
+                metrics = evaluate_ensemble(ensemble_dir, settings, out_dir=out, device="cpu", progress=False,
+                                            runtime=runtime, precision=precision)
+            else:  # the evaluation pipeline runs the default layout: the poses solved from these detections
+                metrics, out = None, None
+        results[runtime, label] = {"ensemble": ensemble, "pred": pred, "metrics": metrics,
+                                   "poses": read_poses(out / "poses.txt") if out else None, "times": []}
     images = test_images(ensemble_dir, a.timing_images)
     for _ in range(a.rounds):  # interleaved: every runtime in every round
         for r in results.values():
@@ -132,20 +142,28 @@ def trained_ensemble_table(a, argv) -> None:
         det0, det = base["pred"]["detected"], r["pred"]["detected"]
         common = det0 & det
         offset = np.linalg.norm(base["pred"]["uv"] - r["pred"]["uv"], axis=-1)[common]
-        ok, R, t = r["poses"]
-        both = ok & ok0
-        diffs = [pose_error(R[i], t[i], R0[i], t0[i]) for i in np.flatnonzero(both)]
-        d_rot = max((d[0] for d in diffs), default=0.0)
-        d_trans = max((d[1] for d in diffs), default=0.0)
-        print(f"| {runtime} | {precision} | {t_net:.3f} | {t_base / t_net:.2f}x | "
-              f"{m['recall_5cm_5deg']:.1%} ({round(m['recall_5cm_5deg'] * n)}/{n}) | {m['recall_10cm_10deg']:.1%} | "
+        if m is None:  # detections only (the contiguous layout): their agreement is the check
+            accuracy = "- | - | "
+            poses = "- | - | - |"
+        else:
+            ok, R, t = r["poses"]
+            both = ok & ok0
+            diffs = [pose_error(R[i], t[i], R0[i], t0[i]) for i in np.flatnonzero(both)]
+            d_rot = max((d[0] for d in diffs), default=0.0)
+            d_trans = max((d[1] for d in diffs), default=0.0)
+            accuracy = (f"{m['recall_5cm_5deg']:.1%} ({round(m['recall_5cm_5deg'] * n)}/{n}) | "
+                        f"{m['recall_10cm_10deg']:.1%} | ")
+            poses = (f"{int((ok == ok0).sum())}/{n} | {d_rot:.2g} deg, {100 * d_trans:.2g} cm | "
+                     f"{m['export_size_mb']:.1f} |")
+        print(f"| {runtime} | {precision} | {t_net:.3f} | {t_base / t_net:.2f}x | {accuracy}"
               f"{(det0 == det).mean():.2%} | {np.median(offset) if len(offset) else 0:.2f} / "
-              f"{offset.max() if len(offset) else 0:.1f} | {int((ok == ok0).sum())}/{n} | "
-              f"{d_rot:.2g} deg, {100 * d_trans:.2g} cm | {m['export_size_mb']:.1f} |")
+              f"{offset.max() if len(offset) else 0:.1f} | {poses}")
     print(f"\nsettings of the ensemble (with --override): detection {detection['detection_method']}, window "
           f"{detection['window']}, detection threshold {detection['detection_threshold']}, RANSAC threshold "
           f"{settings.solver.ransac_threshold_px} px, weights v^{settings.solver.weight_exponent}; 'same poses': "
-          "images localized by both or by neither; the pose difference is over the images both localized")
+          "images localized by both or by neither; the pose difference is over the images both localized; "
+          "'float32 contiguous': eager PyTorch in the NCHW layout (Ensemble(channels_last=False)), its detections "
+          "only")
 
 
 def main(argv=None):

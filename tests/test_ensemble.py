@@ -65,3 +65,25 @@ def test_detections_at_other_sizes_refine_positions_only():
     np.testing.assert_array_equal(refined.peak, plain.peak)
     moved = np.linalg.norm(refined.uv - plain.uv, axis=-1)
     assert moved.max() <= REFINE_RADIUS_PX + 1e-4 and moved.max() > 0
+
+
+def test_eager_members_run_channels_last_with_the_contiguous_heatmaps():
+    """Eager PyTorch runs the members and their inputs channels-last (faster convolutions on the CPU); the heatmaps
+    are the contiguous layout's to float rounding, and ``channels_last=False`` keeps NCHW."""
+    members = _members(2)
+    fast = Ensemble(members)
+    conv_weights = [p for m in fast.members for p in m.parameters() if p.dim() == 4]
+    # (a depthwise or 1 x 1 kernel is both layouts at once; the stem's 3 x 3 x 3 kernels are not)
+    assert all(p.is_contiguous(memory_format=torch.channels_last) for p in conv_weights)
+    assert any(not p.is_contiguous() for p in conv_weights)
+    x = torch.rand(1, 3, 64, 96)
+    seen = []
+    hook = fast.members[0].register_forward_pre_hook(
+        lambda _, args: seen.append(args[0].is_contiguous(memory_format=torch.channels_last)))
+    fast_maps = [h.clone() for h in fast.heatmaps(x)]
+    hook.remove()
+    assert seen == [True]
+    plain = Ensemble(members, channels_last=False)
+    assert all(p.is_contiguous() for m in plain.members for p in m.parameters())
+    for a, b in zip(fast_maps, plain.heatmaps(x), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)

@@ -49,17 +49,23 @@ class Ensemble:
     """The trained members of one ensemble folder (see sldstar.pipelines.train), in evaluation mode."""
 
     def __init__(self, members: list, device: str | torch.device = "cpu", runners: list | None = None,
-                 runtime: str = "torch", precision: str = "float32"):
+                 runtime: str = "torch", precision: str = "float32", channels_last: bool = True):
         """``runners``: one callable per member (sldstar.localization.runtime.Runner) that runs its network with
-        ``runtime`` at ``precision``; None runs the members themselves (eager PyTorch, float32)."""
+        ``runtime`` at ``precision``; None runs the members themselves (eager PyTorch, float32).
+        ``channels_last``: eager PyTorch runs the members and their inputs in channels-last memory format, as
+        training does (data.channels_last): the same heatmaps to float rounding, 1.2-1.3x faster on the CPU
+        (benchmarks/bench_inference.py, the "contiguous" row); False keeps the contiguous NCHW layout."""
         if not members:
             raise ValueError("an ensemble needs at least one member")
         runtimes.check_runtime(runtime, precision)
         self.device = torch.device(device)
         if runtime != "torch" and self.device.type != "cpu":
             raise ValueError(f"runtime={runtime} runs on the CPU; use device=cpu (or runtime=torch on {device})")
-        self.members = [m.to(self.device).eval() for m in members]
         self.runtime, self.precision = runtime, precision
+        # the exports trace their own contiguous copy (sldstar.localization.runtime), so only eager runs change
+        self.memory_format = (torch.channels_last if channels_last and runtime == "torch"
+                              else torch.contiguous_format)
+        self.members = [m.to(self.device, memory_format=self.memory_format).eval() for m in members]
         self.runners = list(runners) if runners is not None else list(self.members)
         if len(self.runners) != len(self.members):
             raise ValueError(f"{len(self.runners)} runners for {len(self.members)} members")
@@ -81,7 +87,7 @@ class Ensemble:
 
     @classmethod
     def from_dir(cls, ensemble_dir: str | Path, device="cpu", runtime: str = "torch",
-                 precision: str = "float32") -> Ensemble:
+                 precision: str = "float32", channels_last: bool = True) -> Ensemble:
         """The members of an ensemble folder; with an exported ``runtime`` (or a precision other than float32) each
         member is exported on first use and run from its export (sldstar.localization.runtime)."""
         ensemble_dir = Path(ensemble_dir)
@@ -98,7 +104,7 @@ class Ensemble:
             members.append(load_detector(ckpt).eval())
         runtimes.check_runtime(runtime, precision)
         if (runtime, precision) == ("torch", "float32"):
-            return cls(members, device, None, runtime, precision)
+            return cls(members, device, None, runtime, precision, channels_last)
 
         def export_at(size):
             """Each member's runner at input size (W, H), exported (and calibrated, for int8) at that size."""
@@ -109,7 +115,8 @@ class Ensemble:
                                            calibration, calibration_key)
                     for m, entry in zip(members, manifest["members"], strict=True)]
 
-        ensemble = cls(members, device, export_at(tuple(members[0].hparams.image_size)), runtime, precision)
+        ensemble = cls(members, device, export_at(tuple(members[0].hparams.image_size)), runtime, precision,
+                       channels_last)
         ensemble.export_at = export_at
         return ensemble
 
@@ -127,7 +134,7 @@ class Ensemble:
     @torch.no_grad()
     def heatmaps(self, images_B3HW: torch.Tensor, mode: str = "sequential") -> list[torch.Tensor]:
         """Heatmaps of every member: list of (B, L_k, h, w)."""
-        images = images_B3HW.to(self.device)
+        images = images_B3HW.to(self.device, memory_format=self.memory_format)
         if mode == "sequential":
             return [run(images) for run in self.runners_for(images)]
         if mode == "batched":
