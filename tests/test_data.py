@@ -422,7 +422,10 @@ def test_datamodule_batches_have_documented_shapes(scene_data, tmp_path):
     assert val["image"].shape == (1, 3, 96, 128) and val["K"].shape == (1, 3, 3)
     assert val["landmarks_cam"].shape == (1, len(ids), 3) and val["landmark_uv"].shape == (1, len(ids), 2)
     assert val["frame"].tolist() == [5]
-    assert dm.on_after_batch_transfer(val, 0) is val
+    val_on_device = dm.on_after_batch_transfer(val, 0)  # the network's channels-last layout, the same pixels
+    assert val_on_device["image"].is_contiguous(memory_format=torch.channels_last) and not val["image"].is_contiguous(
+        memory_format=torch.channels_last)
+    assert torch.equal(val_on_device["image"], val["image"]) and val_on_device["K"] is val["K"]
     R, t = scene.poses()
     uv, z = project(xyz[ids], R[5], t[5], cache.K[5])
     inside = (uv[:, 0] >= 0) & (uv[:, 0] < 128) & (uv[:, 1] >= 0) & (uv[:, 1] < 96) & (z > 0)

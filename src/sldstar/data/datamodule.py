@@ -83,7 +83,7 @@ class LandmarkDataModule(L.LightningDataModule):
         patch_size, positives, randoms, output_stride, sigma, augment, rotation_range, focal_range,
         max_outside, photometric, exposure_stops, noise_std, colour_stops: see
         :class:`sldstar.data.patches.PatchSampler`.
-        channels_last: return training images in channels-last memory format.
+        channels_last: training images in channels-last memory format, and full images (val, test) once on the device.
         cache_dir: parent folder of the image cache (default ``~/.cache/sldstar/images``).
         seed: seeds the epoch shuffles and every item's random draws.
         val_max_images: use at most this many evenly spaced val images (None: all).
@@ -207,7 +207,10 @@ class LandmarkDataModule(L.LightningDataModule):
         return self._full_image_loader(self.scene.split_indices("test"))
 
     def on_after_batch_transfer(self, batch, dataloader_idx: int):
-        # Only training batches carry source windows; full-image batches pass through unchanged.
+        # Only training batches carry source windows; full-image batches (val, test) pass through, their images in
+        # the layout of the network the training made channels-last (one conversion per batch, not per convolution)
         if isinstance(batch, dict) and "window" in batch:
             return self.sampler.build_batch(batch, batch["window"].device, channels_last=self.channels_last)
+        if self.channels_last and isinstance(batch, dict) and "image" in batch:
+            return {**batch, "image": batch["image"].contiguous(memory_format=torch.channels_last)}
         return batch
