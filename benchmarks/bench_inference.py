@@ -98,20 +98,20 @@ def trained_ensemble_table(a, argv) -> None:
     work = Path(tempfile.mkdtemp(prefix="bench_inference-"))
     results = {}
     for runtime, precision, channels_last in rows:  # accuracy on the whole test split (exports made once, untimed)
-        label = precision if channels_last or runtime != "torch" else f"{precision} contiguous"
+        label = precision if channels_last else f"{precision} contiguous"
         print(f"{runtime} {label}: localizing {len(frames)} test images", file=sys.stderr, flush=True)
         out = work / f"{runtime}-{label.replace(' ', '-')}"
         with contextlib.redirect_stdout(sys.stderr):  # the exporter's and the evaluation's own messages
             ensemble = Ensemble.from_dir(ensemble_dir, "cpu", runtime, precision, channels_last)
             pred = predict(ensemble, ensemble_dir, scene, frames, detection, "sequential", downsample,
                            use_cache=False, progress=False)
+            metrics, poses = None, None  # the evaluation pipeline runs the default layout only
             if channels_last:
                 metrics = evaluate_ensemble(ensemble_dir, settings, out_dir=out, device="cpu", progress=False,
                                             runtime=runtime, precision=precision)
-            else:  # the evaluation pipeline runs the default layout: the poses solved from these detections
-                metrics, out = None, None
-        results[runtime, label] = {"ensemble": ensemble, "pred": pred, "metrics": metrics,
-                                   "poses": read_poses(out / "poses.txt") if out else None, "times": []}
+                poses = read_poses(out / "poses.txt")
+        results[runtime, label] = {"ensemble": ensemble, "pred": pred, "metrics": metrics, "poses": poses,
+                                   "times": []}
     images = test_images(ensemble_dir, a.timing_images)
     for _ in range(a.rounds):  # interleaved: every runtime in every round
         for r in results.values():

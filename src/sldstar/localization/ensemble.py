@@ -53,7 +53,7 @@ class Ensemble:
         """``runners``: one callable per member (sldstar.localization.runtime.Runner) that runs its network with
         ``runtime`` at ``precision``; None runs the members themselves (eager PyTorch, float32).
         ``channels_last``: eager PyTorch runs the members and their inputs in channels-last memory format, as
-        training does (data.channels_last): the same heatmaps to float rounding, 1.2-1.3x faster on the CPU
+        training does (data.channels_last): the same heatmaps to float rounding, 1.17x faster on the 2-core CPU
         (benchmarks/bench_inference.py, the "contiguous" row); False keeps the contiguous NCHW layout."""
         if not members:
             raise ValueError("an ensemble needs at least one member")
