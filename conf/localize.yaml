@@ -22,6 +22,7 @@ solver:                 # the keys of conf/solver/prosac.yaml (tests/test_evalua
   detection_method: ???
   window: ???
   refine_scales: ???
+  candidate_scales: ???
   method: ???
   weight_exponent: ???
   ransac_threshold_px: ???

@@ -10,8 +10,10 @@ from sldstar.localization.detections import (
     DetectionConfig,
     DetectionInputError,
     Detections,
+    candidates_apart,
     detection_weights,
     extract_detections,
+    match_weights,
     refine_across_scales,
     scaled_input_size,
 )
@@ -247,7 +249,7 @@ def test_refinement_averages_the_scales_near_the_native_detection_with_their_pea
         refine_across_scales(uv[..., 0], peak, detected)
 
 
-def test_scaled_input_sizes_are_multiples_of_the_stride_and_refine_scales_are_checked():
+def test_scaled_input_sizes_are_multiples_of_the_stride_and_refine_and_candidate_scales_are_checked():
     assert scaled_input_size((640, 352), 1.25, 8) == (800, 440)
     assert scaled_input_size((640, 352), 1.5, 8) == (960, 528)
     assert scaled_input_size((96, 64), 0.01, 8) == (8, 8)
@@ -256,3 +258,50 @@ def test_scaled_input_sizes_are_multiples_of_the_stride_and_refine_scales_are_ch
     for bad in ([0.0], [-1.0], ["1.5"], [float("nan")], 1.5):
         with pytest.raises(DetectionInputError, match="solver.refine_scales"):
             DetectionConfig(refine_scales=bad).validate()
+    assert DetectionConfig(candidate_scales=[0.75, 1.5]).candidate_scales == (0.75, 1.5)
+    for bad in ([0.0], ["1.5"], 0.75, [1.0]):
+        with pytest.raises(DetectionInputError, match="solver.candidate_scales"):
+            DetectionConfig(candidate_scales=bad).validate()
+
+
+def test_candidates_are_the_detections_apart_from_the_native_one_and_from_earlier_candidates():
+    # one image, four landmarks; native: 0 and 1 detected, 2 and 3 not
+    native_uv = np.array([[[10.0, 10.0], [50.0, 50.0], [0.0, 0.0], [0.0, 0.0]]])
+    native_detected = np.array([[True, True, False, False]])
+    uv = np.array([
+        [[[12.0, 11.0], [60.0, 50.0], [30.0, 30.0], [70.0, 70.0]]],   # scale A
+        [[[30.0, 10.0], [61.0, 51.0], [31.0, 31.0], [90.0, 90.0]]],   # scale B
+    ])
+    detected = np.array([[[True, True, True, False]], [[True, True, True, True]]])
+    kept = candidates_apart(uv, detected, native_uv, native_detected)
+    # A: landmark 0 within 4 px of its native detection adds nothing; 1 lies 10 px off and 2 is a new landmark;
+    # 3 is not detected at A
+    np.testing.assert_array_equal(kept[0, 0], [False, True, True, False])
+    # B: 0 lies 20 px off its native detection; 1 and 2 repeat A's candidates (within 4 px); 3 is new
+    np.testing.assert_array_equal(kept[1, 0], [True, False, False, True])
+    # a wider radius merges landmark 1's 10 px candidate into its native detection
+    np.testing.assert_array_equal(candidates_apart(uv, detected, native_uv, native_detected, 11.0)[0, 0],
+                                  [False, False, True, False])
+    with pytest.raises(DetectionInputError, match="candidates_apart"):
+        candidates_apart(uv[0], detected, native_uv, native_detected)
+
+
+def test_matches_are_the_detections_then_the_candidates_weighted_down():
+    from sldstar.localization.detections import CANDIDATE_WEIGHT
+    from sldstar.localization.ensemble import EnsembleDetections
+
+    peak = np.array([[0.9, 0.2, 0.5]])
+    uv = np.array([[[1.0, 1.0], [2.0, 2.0], [3.0, 3.0]]])
+    det = EnsembleDetections(peak, uv, peak > 0.3, np.array([7, 8, 9]))
+    columns, match_uv, match_peak, candidate = det.matches(0)  # no candidate scales: the detections alone
+    np.testing.assert_array_equal(columns, [0, 2])
+    assert not candidate.any()
+    det = EnsembleDetections(peak, uv, peak > 0.3, np.array([7, 8, 9]), candidate_peak=np.array([[[0.6, 0.4, 0.8]]]),
+                             candidate_uv=np.array([[[[9.0, 9.0], [8.0, 8.0], [7.0, 7.0]]]]),
+                             candidate_detected=np.array([[[False, True, True]]]))
+    columns, match_uv, match_peak, candidate = det.matches(0)
+    np.testing.assert_array_equal(columns, [0, 2, 1, 2])
+    np.testing.assert_array_equal(match_uv, [[1, 1], [3, 3], [8, 8], [7, 7]])
+    np.testing.assert_array_equal(candidate, [False, False, True, True])
+    np.testing.assert_allclose(match_weights(match_peak, candidate, 2.0),
+                               [0.81, 0.25, CANDIDATE_WEIGHT * 0.16, CANDIDATE_WEIGHT * 0.64])

@@ -60,7 +60,7 @@ def test_detections_at_other_sizes_refine_positions_only():
     np.testing.assert_array_equal(native.uv, plain.uv)
     assert t_network > 0 and t_detection > 0
     big = torch.nn.functional.interpolate(x, size=(96, 144), mode="bilinear", align_corners=False)
-    refined, _, _ = ens.detect_at_sizes([x, big], threshold=-1.0)
+    refined, _, _ = ens.detect_at_sizes([x, big], threshold=-1.0, refine_scales=[1.5])
     np.testing.assert_array_equal(refined.detected, plain.detected)
     np.testing.assert_array_equal(refined.peak, plain.peak)
     moved = np.linalg.norm(refined.uv - plain.uv, axis=-1)

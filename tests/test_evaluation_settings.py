@@ -150,7 +150,8 @@ def test_localizer_from_run_uses_the_run_settings(trained):
     cfg, _, run_dir = trained
     loc = Localizer.from_run(run_dir)
     assert loc.detection == {"threshold": 0.0, "window": cfg.solver.window, "method": cfg.solver.detection_method,
-                             "refine_scales": tuple(cfg.solver.refine_scales)}
+                             "refine_scales": tuple(cfg.solver.refine_scales),
+                             "candidate_scales": tuple(cfg.solver.candidate_scales)}
     assert loc.solver == EvaluationSettings.from_train_config(cfg).solver
     assert loc.solver.ransac_threshold_px == cfg.solver.ransac_threshold_px != SolverConfig().ransac_threshold_px
     changed = Localizer.from_run(run_dir, window=3, solver={"weight_exponent": 1.0})
@@ -159,7 +160,7 @@ def test_localizer_from_run_uses_the_run_settings(trained):
     assert changed.solver.ransac_threshold_px == cfg.solver.ransac_threshold_px
     # without a run: the detection settings its members were validated with (their checkpoints), which validate at
     # the native input only
-    assert Localizer(loc.ensemble).detection == {**loc.detection, "refine_scales": ()}
+    assert Localizer(loc.ensemble).detection == {**loc.detection, "refine_scales": (), "candidate_scales": ()}
 
 
 def test_refine_scales_move_positions_not_detections_and_key_their_own_cache(trained, tmp_path):
@@ -180,7 +181,7 @@ def test_refine_scales_move_positions_not_detections_and_key_their_own_cache(tra
     assert again["predictions_cached"] and again["recall_5cm_5deg"] == m["recall_5cm_5deg"]
 
     scene = Indoor6Scene(cfg.scene.root, cfg.scene.name)
-    plain, refining = (Localizer.from_run(run_dir, refine_scales=f) for f in ([], [1.5]))
+    plain, refining = (Localizer.from_run(run_dir, refine_scales=f, candidate_scales=[]) for f in ([], [1.5]))
     moved = []
     for j in scene.split_indices("test"):
         frame = scene.frames[j]
@@ -189,6 +190,44 @@ def test_refine_scales_move_positions_not_detections_and_key_their_own_cache(tra
         np.testing.assert_array_equal(refined.landmark_ids, native.landmark_ids)
         moved.append(not np.array_equal(refined.uv, native.uv))
     assert any(moved)
+
+
+def test_candidate_scales_add_matches_not_detections_and_key_their_own_cache(trained, tmp_path):
+    """solver.candidate_scales: the run's detections and their metrics unchanged, more matches given to the solver
+    (poses.txt counts them), a cache of their own, recorded in evaluation.json; the Localizer takes the key too."""
+    from sldstar.localization.localizer import Localizer
+    from sldstar.pipelines.localize import evaluate_ensemble
+
+    cfg, _, run_dir = trained
+    plain = {"refine_scales": [], "candidate_scales": []}
+    native = evaluate_ensemble(run_dir, {"solver": plain}, out_dir=tmp_path / "native", progress=False)
+    m = evaluate_ensemble(run_dir, {"solver": {**plain, "candidate_scales": [1.5]}}, out_dir=tmp_path,
+                          progress=False)
+    assert not m["predictions_cached"]
+    assert json.loads((tmp_path / "evaluation.json").read_text())["solver"]["candidate_scales"] == [1.5]
+    assert resolve_settings(tmp_path).detection.candidate_scales == (1.5,)
+    assert m["num_detections"] == native["num_detections"]
+    assert m["median_pixel_err_visible_px"] == native["median_pixel_err_visible_px"]
+    assert native["candidates_per_image"] == 0 < m["candidates_per_image"]
+    matches = np.loadtxt(tmp_path / "poses.txt", usecols=4)  # the correspondences given to the solver
+    detections = np.loadtxt(tmp_path / "native" / "poses.txt", usecols=4)
+    assert matches.mean() == pytest.approx(detections.mean() + m["candidates_per_image"])
+    again = evaluate_ensemble(tmp_path, out_dir=tmp_path / "again", progress=False)
+    assert again["predictions_cached"] and again["candidates_per_image"] == m["candidates_per_image"]
+    assert (tmp_path / "again" / "poses.txt").read_text() == (tmp_path / "poses.txt").read_text()
+
+    scene = Indoor6Scene(cfg.scene.root, cfg.scene.name)
+    base, more = (Localizer.from_run(run_dir, refine_scales=[], candidate_scales=f) for f in ([], [1.5]))
+    added = []
+    for j in scene.split_indices("test"):
+        frame = scene.frames[j]
+        image = np.asarray(Image.open(scene.image_path(frame.name)).convert("RGB"))
+        a, b = base.localize(image, frame.K), more.localize(image, frame.K)
+        # the detections first, as without candidates, then the candidates: landmarks detected elsewhere
+        np.testing.assert_array_equal(b.landmark_ids[:len(a.landmark_ids)], a.landmark_ids)
+        np.testing.assert_array_equal(b.uv[:len(a.uv)], a.uv)
+        added.append(len(b.landmark_ids) - len(a.landmark_ids))
+    assert min(added) >= 0 and max(added) > 0
 
 
 def test_time_per_image_includes_decoding(trained, tmp_path, monkeypatch):

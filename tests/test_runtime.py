@@ -69,9 +69,9 @@ def test_exported_float32_gives_the_pytorch_detections_and_poses(tiny_ensemble, 
     np.testing.assert_array_equal(ref_poses[:, 0], got[:, 0])  # the same images succeed
     np.testing.assert_array_equal(ref_poses[:, 3], got[:, 3])  # with the same detections
     np.testing.assert_allclose(ref_poses[:, 5:], got[:, 5:], atol=1e-3)  # and the same poses
-    # the run refines across input scales (the quickstart's solver.refine_scales): each member has one export per
-    # stretched input size besides its native one
-    sizes = exported.input_sizes(m["solver"]["refine_scales"])
+    # the run refines across input scales and takes candidates from others (the quickstart's solver.refine_scales and
+    # candidate_scales): each member has one export per stretched input size besides its native one
+    sizes = exported.input_sizes(m["solver"]["refine_scales"], m["solver"]["candidate_scales"])
     assert len(sizes) > 1
     for member in sorted(tiny_ensemble.glob("member_*")):
         assert {p.name for p in member.glob("export*")} >= {"export", *(f"export-{w}x{h}" for w, h in sizes[1:])}

@@ -73,6 +73,11 @@ def test_cpu_reference_trains_all_its_landmarks_as_one_head_of_the_shared_backbo
     assert EvaluationSettings.from_train_config(ref).detection.refine_scales == (1.25, 1.5)
     assert list(compose_config("train", []).solver.refine_scales) == [1.25, 1.5]
     assert list(compose_config("train", ["experiment=indoor6_sldstar"]).solver.refine_scales) == []
+    # and both take the candidates across input scales (the quickstart's); cpu_ensemble and the paper's recipe do not
+    assert EvaluationSettings.from_train_config(ref).detection.candidate_scales == (0.75, 1.25, 1.5)
+    assert list(compose_config("train", []).solver.candidate_scales) == [0.75, 1.25, 1.5]
+    for other in ("experiment=indoor6_sldstar", "experiment=cpu_ensemble"):
+        assert list(compose_config("train", [other]).solver.candidate_scales) == []
     one_head_300 = compose_config("train", ["experiment=cpu_reference", "ensemble=300x1"])
     assert (one_head_300.ensemble.landmarks_per_member, one_head_300.model.num_heads) == (300, 1)
     two_heads = compose_config("train", ["experiment=cpu_reference", "ensemble=150x2"])
@@ -109,9 +114,12 @@ def test_cpu_ensemble_trains_two_independent_networks_of_500_for_8_epochs():
     assert (ens.trainer.max_epochs, ens.optim.lr_step_epochs, ens.trainer.check_val_every_n_epoch) == (8, 40, 1)
     quick = compose_config("train", [])
     assert (ens.data, ens.backbone) == (quick.data, quick.backbone)
-    # the solver too, but for the quickstart's second, uniform RANSAC (cpu_ensemble keeps the paper's one PROSAC)
+    # the solver too, but for the quickstart's second, uniform RANSAC and its candidates across input scales
+    # (cpu_ensemble keeps the paper's one PROSAC and the detections alone)
     assert ens.solver.ransac_samplers == ["prosac"] and quick.solver.ransac_samplers == ["prosac", "uniform"]
-    assert {**ens.solver, "ransac_samplers": None} == {**quick.solver, "ransac_samplers": None}
+    assert list(ens.solver.candidate_scales) == [] and list(quick.solver.candidate_scales) == [0.75, 1.25, 1.5]
+    own = {"ransac_samplers": None, "candidate_scales": None}
+    assert {**ens.solver, **own} == {**quick.solver, **own}
     before = compose_config("train", ["experiment=cpu_ensemble", "ensemble=150x2", "augmentation=official"])
     assert (before.ensemble.landmarks_per_member, before.data.colour_stops, before.data.rotation_range) == (150, 0, 0.1)
     # the tiny test scene keeps its own ordered set

@@ -13,8 +13,10 @@ from sldstar.localization.solver import (
     SolverConfig,
     SolverInputError,
     _refine_reselecting,
+    one_per_group,
     ransac_threshold_px,
     refine_pose_weighted,
+    reprojection_errors,
     solve_pose,
 )
 
@@ -373,3 +375,38 @@ def test_samplers_keep_the_pose_with_the_most_inliers_whatever_their_order():
     b = solve_pose(uv, xyz, K, peak**2, SolverConfig(ransac_samplers=["uniform", "prosac"]))
     np.testing.assert_array_equal(a.inliers, b.inliers)
     np.testing.assert_allclose(a.t, b.t, atol=1e-9)
+
+
+def test_one_match_a_group_is_the_one_with_the_smallest_error():
+    errors = np.array([3.0, 1.0, 2.0, 0.5, 9.0, 1.0])
+    groups = np.array([7, 7, 7, 2, 2, 5])
+    mask = np.array([True, True, True, False, True, True])
+    # group 7: the 1 px match of three; group 2: the 0.5 px match is not masked, so the 9 px one; group 5 alone
+    np.testing.assert_array_equal(one_per_group(errors, mask, groups), [False, True, False, False, True, True])
+    np.testing.assert_array_equal(one_per_group(errors, mask, None), mask)
+
+
+def test_candidates_of_one_landmark_count_once_as_the_one_the_pose_reprojects_best():
+    """Each landmark matched twice (its detection and a candidate 3 px off, both within the 4 px threshold): with
+    the groups the inliers hold one match a landmark, the nearer one, and the pose is as good as from the
+    detections alone; without them both count."""
+    rng = np.random.default_rng(5)
+    R, t, uv, xyz, peak, _ = make_problem(rng, 60, outlier_fraction=0.0, noise_px=0.5)
+    offset = rng.normal(size=(60, 2))
+    candidates = uv + 3.0 * offset / np.linalg.norm(offset, axis=1, keepdims=True)
+    uv2, xyz2 = np.concatenate([uv, candidates]), np.concatenate([xyz, xyz])
+    weights, groups = np.concatenate([peak, 0.5 * peak]) ** 2, np.tile(np.arange(60), 2)
+    both = solve_pose(uv2, xyz2, K, weights)
+    once = solve_pose(uv2, xyz2, K, weights, groups_D=groups)
+    assert both.success and once.success
+    assert both.num_inliers > 60 and once.num_inliers == 60
+    assert np.array_equal(np.sort(groups[once.inliers]), np.arange(60))
+    errors = reprojection_errors(once.R, once.t, uv2, xyz2, K)
+    np.testing.assert_array_equal(once.inliers, one_per_group(errors, errors < 4.0, groups))
+    assert once.inliers[:60].sum() >= 55  # the detections, 0.5 px off, beat the 3 px candidates
+    alone = solve_pose(uv, xyz, K, peak ** 2)
+    rot_once, trans_once = pose_error(once.R, once.t, R, t)
+    rot_alone, trans_alone = pose_error(alone.R, alone.t, R, t)
+    assert rot_once < 2 * rot_alone + 0.02 and trans_once < 2 * trans_alone + 0.005
+    with pytest.raises(SolverInputError, match="groups_D"):
+        solve_pose(uv2, xyz2, K, weights, groups_D=groups[:10])

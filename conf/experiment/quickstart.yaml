@@ -29,3 +29,11 @@ solver:
   # default val sessions of seeds 0 / 9 / 18 / 19 / 21 and cpu_reference's of 20 / 11 / 12 unchanged). 1-9 ms more a
   # query image here (docs/cpu_training.md, "A uniform RANSAC after PROSAC")
   ransac_samplers: [prosac, uniform]
+  # where the networks at 0.75, 1.25 or 1.5 times the input size put a landmark elsewhere than the native input (or
+  # find one it misses), that position joins the matches as a further candidate, at half the weight, and RANSAC keeps
+  # what agrees with the pose (not in the paper; sldstar.localization.detections, "Candidates across input scales"):
+  # on the far val sessions of seeds 9 / 8 / 14 / 15 (the 20-epoch trainings) 145 / 290 / 375 summed points within
+  # 1 / 2 / 5 cm-deg against 140 / 267.5 / 367.5, on cpu_reference's default val sessions of seeds 9 / 8 / 11 / 12
+  # 277.5 / 357.5 / 392.5 against 285 / 360 / 385; the network time of a query image 1.1 times the refinement's
+  # (docs/cpu_training.md, "Candidates across input scales")
+  candidate_scales: [0.75, 1.25, 1.5]

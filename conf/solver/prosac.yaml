@@ -8,6 +8,10 @@ window: 17                   # heatmap cells
 # [] = the native input only (paper); [1.25, 1.5] runs the networks 5-9 times as long per query image on a CPU
 # (sldstar.localization.detections, "Refinement across input scales")
 refine_scales: []
+# input scales whose detections apart from the native ones join the matches as further candidates of their landmarks,
+# RANSAC choosing among them: [] = none (paper); [0.75, 1.25, 1.5] (the quickstart's) far from the training views
+# (sldstar.localization.detections, "Candidates across input scales")
+candidate_scales: []
 method: prosac               # prosac | poselib (optional package) | official
 weight_exponent: 2.0         # e in w = v^e; 0 = unweighted (paper Table 3)
 ransac_threshold_px: 4.0     # inlier threshold, pixels of the network input image

@@ -32,6 +32,15 @@ cell is 6.4 and 5.3 native pixels. The native input alone decides which landmark
 (so the detection threshold keeps the meaning it was validated with); each detected landmark's position becomes the
 peak-weighted mean of its positions at the scales whose detection lies within REFINE_RADIUS_PX of the native one
 (:func:`refine_across_scales`). Measured in docs/cpu_training.md ("Refinement across input scales").
+
+Candidates across input scales (``solver.candidate_scales``, not in the paper): where the network at another input
+scale puts a landmark's peak elsewhere (more than REFINE_RADIUS_PX from the landmark's native detection and from the
+candidates of the scales before it) or detects a landmark the native input misses, that position joins the matches
+as a further candidate of the landmark (:func:`candidates_apart`), weighted CANDIDATE_WEIGHT times its w = v^e, and
+the pose solver's RANSAC keeps whichever agrees with the pose. Far from the training views the right scale of a
+landmark's appearance is not the native one: no rule on the peaks picks the right candidate (the landmarks that
+two scales agree on are as often wrong as right), the geometry does. Chosen on the far val sessions of four seeds
+(docs/cpu_training.md, "Candidates across input scales").
 """
 
 from __future__ import annotations
@@ -52,6 +61,10 @@ _OFFICIAL_CENTROID_EPS = 1e-4
 #: still refine it: half a cell at stride 8, so that another scale's peak on something else never moves a landmark.
 REFINE_RADIUS_PX = 4.0
 
+#: Factor on the weights w = v^e of the candidates across input scales: after the native detections in PROSAC's
+#: order, and less in the refinement (0.25 and 0.5 measured alike on the far val sessions, 1.0 lost at 1-2 cm).
+CANDIDATE_WEIGHT = 0.5
+
 
 class DetectionInputError(ValueError):
     """Heatmaps or detection parameters are not of the expected form."""
@@ -69,16 +82,21 @@ class DetectionConfig:
         method: one of DETECTION_METHODS.
         refine_scales: input scales (factors of the network input size, > 0) whose detections refine the native
             ones' positions (module docstring); () = the native input only, as in the paper.
+        candidate_scales: input scales whose detections apart from the native ones join the matches as further
+            candidates (module docstring); () = none, as in the paper.
     """
 
     threshold: float = 0.3
     window: int = 17
     method: str = "window"
     refine_scales: tuple[float, ...] = ()
+    candidate_scales: tuple[float, ...] = ()
 
     def __post_init__(self):
-        if isinstance(self.refine_scales, Sequence) and not isinstance(self.refine_scales, str):
-            self.refine_scales = tuple(self.refine_scales)  # a YAML / JSON list compares equal to its tuple
+        for name in ("refine_scales", "candidate_scales"):
+            scales = getattr(self, name)
+            if isinstance(scales, Sequence) and not isinstance(scales, str):
+                setattr(self, name, tuple(scales))  # a YAML / JSON list compares equal to its tuple
 
     def validate(self) -> None:
         """Raise DetectionInputError naming the first setting that is out of range."""
@@ -91,11 +109,16 @@ class DetectionConfig:
                                               or self.window % 2 == 0):
             raise DetectionInputError(f"solver.window must be an odd positive integer (heatmap cells), "
                                       f"got {self.window}")
-        scales = self.refine_scales
-        if not isinstance(scales, (list, tuple)) or not all(
-                isinstance(f, (int, float)) and not isinstance(f, bool) and np.isfinite(f) and f > 0 for f in scales):
-            raise DetectionInputError(f"solver.refine_scales must be a list of input scales > 0 (e.g. [1.25, 1.5]; "
-                                      f"[] for the native input only), got {scales!r}")
+        for name in ("refine_scales", "candidate_scales"):
+            scales = getattr(self, name)
+            if not isinstance(scales, (list, tuple)) or not all(
+                    isinstance(f, (int, float)) and not isinstance(f, bool) and np.isfinite(f) and f > 0
+                    for f in scales):
+                raise DetectionInputError(f"solver.{name} must be a list of input scales > 0 (e.g. [1.25, 1.5]; "
+                                          f"[] for the native input only), got {scales!r}")
+        if 1.0 in self.candidate_scales:
+            raise DetectionInputError("solver.candidate_scales must not hold 1.0: the native input's detections "
+                                      "are the matches already")
 
 
 def scaled_input_size(image_size: tuple[int, int], scale: float, output_stride: int) -> tuple[int, int]:
@@ -128,6 +151,43 @@ def refine_across_scales(uv_SBN2: np.ndarray, peak_SBN: np.ndarray, detected_SBN
     total = weights.sum(0)
     refined = (weights[..., None] * uv).sum(0) / np.where(total > 0, total, 1.0)[..., None]
     return np.where((total > 0)[..., None], refined, uv[0])
+
+
+def candidates_apart(uv_CBN2: np.ndarray, detected_CBN: np.ndarray, native_uv_BN2: np.ndarray,
+                     native_detected_BN: np.ndarray, radius_px: float = REFINE_RADIUS_PX) -> np.ndarray:
+    """Which detections at the candidate scales become candidates (module docstring).
+
+    Args:
+        uv_CBN2: (C, B, N, 2) positions at each of C candidate scales, in NATIVE network-input pixels.
+        detected_CBN: (C, B, N) bool, detected at that scale.
+        native_uv_BN2, native_detected_BN: the native detections (B, N, 2), (B, N).
+        radius_px: a detection within this distance of the native one or of an earlier candidate adds nothing.
+
+    Returns:
+        (C, B, N) bool: the detections kept as candidates, scale by scale in the given order.
+    """
+    uv, detected = np.asarray(uv_CBN2, np.float64), np.asarray(detected_CBN, bool)
+    native_uv, native_detected = np.asarray(native_uv_BN2, np.float64), np.asarray(native_detected_BN, bool)
+    if (uv.ndim != 4 or uv.shape[-1] != 2 or detected.shape != uv.shape[:3]
+            or native_uv.shape != uv.shape[1:] or native_detected.shape != uv.shape[1:3]):
+        raise DetectionInputError(f"candidates_apart needs uv (C, B, N, 2), detected (C, B, N), native uv (B, N, 2) "
+                                  f"and detected (B, N); got {uv.shape}, {detected.shape}, {native_uv.shape}, "
+                                  f"{native_detected.shape}")
+    kept = np.zeros_like(detected)
+    taken_uv, taken = [native_uv], [native_detected]
+    for c in range(len(uv)):
+        near = np.zeros(detected.shape[1:], bool)
+        for other_uv, other in zip(taken_uv, taken, strict=True):
+            near |= other & (np.linalg.norm(uv[c] - other_uv, axis=-1) <= radius_px)
+        kept[c] = detected[c] & ~near
+        taken_uv.append(uv[c]), taken.append(kept[c])
+    return kept
+
+
+def match_weights(peak, candidate, exponent: float) -> np.ndarray:
+    """(K,) the solver weights of K matches: w = v^e (:func:`detection_weights`), times CANDIDATE_WEIGHT for the
+    candidates across input scales (``candidate`` (K,) bool)."""
+    return detection_weights(np.asarray(peak, np.float64), exponent) * np.where(candidate, CANDIDATE_WEIGHT, 1.0)
 
 
 @dataclass(frozen=True)

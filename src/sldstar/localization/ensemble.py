@@ -24,7 +24,13 @@ import numpy as np
 import torch
 
 from sldstar.localization import runtime as runtimes
-from sldstar.localization.detections import DetectionConfig, extract_detections, refine_across_scales, scaled_input_size
+from sldstar.localization.detections import (
+    DetectionConfig,
+    candidates_apart,
+    extract_detections,
+    refine_across_scales,
+    scaled_input_size,
+)
 from sldstar.models.lightning_module import load_detector
 
 INFERENCE_MODES = ("sequential", "batched")
@@ -36,13 +42,46 @@ class EnsembleDetections:
     """Detections of all members for a batch of images, in global landmark order of ``landmark_ids``.
 
     peak (B, N) raw peak values v; uv (B, N, 2) sub-pixel positions in network-input pixels; detected (B, N) bool;
-    landmark_ids (N,) global ids of the columns.
+    landmark_ids (N,) global ids of the columns. The candidates across input scales (C of them, 0 without
+    ``solver.candidate_scales``; sldstar.localization.detections): candidate_peak (C, B, N), candidate_uv
+    (C, B, N, 2) in native network-input pixels, candidate_detected (C, B, N) bool, the ones kept as candidates.
     """
 
     peak: np.ndarray
     uv: np.ndarray
     detected: np.ndarray
     landmark_ids: np.ndarray
+    candidate_peak: np.ndarray | None = None
+    candidate_uv: np.ndarray | None = None
+    candidate_detected: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.candidate_peak is None:
+            self.candidate_peak = np.zeros((0, *self.peak.shape), self.peak.dtype)
+            self.candidate_uv = np.zeros((0, *self.uv.shape), self.uv.dtype)
+            self.candidate_detected = np.zeros((0, *self.detected.shape), bool)
+
+    def matches(self, image_index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The matches of one image for the pose solver: the native detections, then the candidates.
+
+        Returns:
+            columns (K,) int64 of ``landmark_ids`` (a landmark repeats once per candidate), uv (K, 2) float64
+            network-input pixels, peak (K,) float64, candidate (K,) bool.
+        """
+        return image_matches(self.peak[image_index], self.uv[image_index], self.detected[image_index],
+                             self.candidate_peak[:, image_index], self.candidate_uv[:, image_index],
+                             self.candidate_detected[:, image_index])
+
+
+def image_matches(peak_N, uv_N2, detected_N, candidate_peak_CN, candidate_uv_CN2, candidate_detected_CN):
+    """:meth:`EnsembleDetections.matches` of one image from its arrays (the shapes there, less the batch axis)."""
+    columns = [np.flatnonzero(detected_N)] + [np.flatnonzero(d) for d in candidate_detected_CN]
+    found = list(zip(candidate_uv_CN2, candidate_peak_CN, columns[1:], strict=True))
+    uv = [np.asarray(uv_N2)[columns[0]]] + [np.asarray(u)[c] for u, _, c in found]
+    peak = [np.asarray(peak_N)[columns[0]]] + [np.asarray(p)[c] for _, p, c in found]
+    candidate = np.repeat([False] + [True] * (len(columns) - 1), [len(c) for c in columns])
+    return (np.concatenate(columns).astype(np.int64), np.concatenate(uv).astype(np.float64).reshape(-1, 2),
+            np.concatenate(peak).astype(np.float64), candidate)
 
 
 class Ensemble:
@@ -177,19 +216,33 @@ class Ensemble:
         """Detections of every landmark of every member, merged in global-id order of the members' parts."""
         return self.detect_heatmaps(self.heatmaps(images_B3HW, mode), threshold, window, method)
 
-    def input_sizes(self, refine_scales=()) -> list[tuple[int, int]]:
-        """(W, H) of each network input of an image: the native size, then one per refinement scale
-        (sldstar.localization.detections, "Refinement across input scales")."""
-        return [tuple(self.image_size)] + [scaled_input_size(self.image_size, s, self.output_stride)
-                                           for s in refine_scales]
+    @staticmethod
+    def input_scales(refine_scales=(), candidate_scales=()) -> list[float]:
+        """The input scales an image runs at: 1.0 (native), the refinement scales, then the candidate scales not
+        among them (sldstar.localization.detections)."""
+        scales = [1.0]
+        for s in (*refine_scales, *candidate_scales):
+            if float(s) not in scales:
+                scales.append(float(s))
+        return scales
+
+    def input_sizes(self, refine_scales=(), candidate_scales=()) -> list[tuple[int, int]]:
+        """(W, H) of each network input of an image, one per :meth:`input_scales`."""
+        return [tuple(self.image_size) if s == 1.0 else scaled_input_size(self.image_size, s, self.output_stride)
+                for s in self.input_scales(refine_scales, candidate_scales)]
 
     @torch.no_grad()
     def detect_at_sizes(self, inputs: list[torch.Tensor], mode: str = "sequential",
                         threshold: float = DetectionConfig.threshold, window: int = DetectionConfig.window,
-                        method: str = DetectionConfig.method) -> tuple[EnsembleDetections, float, float]:
-        """Detections of one batch given at the sizes of :meth:`input_sizes` (``inputs[0]`` native): the native
-        detections with their positions refined by the other sizes (``refine_across_scales``). Returns them and the
-        seconds spent in the networks and in the detection."""
+                        method: str = DetectionConfig.method, refine_scales=(),
+                        candidate_scales=()) -> tuple[EnsembleDetections, float, float]:
+        """Detections of one batch given at the sizes of ``input_sizes(refine_scales, candidate_scales)``
+        (``inputs[0]`` native): the native detections with their positions refined by the refinement scales
+        (``refine_across_scales``) and the candidates of the candidate scales (``candidates_apart``). Returns them
+        and the seconds spent in the networks and in the detection."""
+        scales = self.input_scales(refine_scales, candidate_scales)
+        if len(inputs) != len(scales):
+            raise ValueError(f"detect_at_sizes got {len(inputs)} inputs for the {len(scales)} input scales {scales}")
         sync = torch.cuda.synchronize if self.device.type == "cuda" else (lambda: None)
         found, t_network, t_detection = [], 0.0, 0.0
         for x in inputs:
@@ -204,11 +257,18 @@ class Ensemble:
             found.append(det)
             t_network, t_detection = t_network + t1 - t0, t_detection + time.perf_counter() - t1
         native = found[0]
-        if len(found) > 1:
-            t0 = time.perf_counter()
-            native.uv = refine_across_scales(np.stack([d.uv for d in found]), np.stack([d.peak for d in found]),
-                                             np.stack([d.detected for d in found])).astype(native.uv.dtype)
-            t_detection += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        refining = [found[0]] + [found[scales.index(float(s))] for s in refine_scales]
+        if len(refining) > 1:
+            native.uv = refine_across_scales(np.stack([d.uv for d in refining]), np.stack([d.peak for d in refining]),
+                                             np.stack([d.detected for d in refining])).astype(native.uv.dtype)
+        if len(candidate_scales):
+            candidates = [found[scales.index(float(s))] for s in candidate_scales]
+            native.candidate_uv = np.stack([d.uv for d in candidates]).astype(native.uv.dtype)
+            native.candidate_peak = np.stack([d.peak for d in candidates])
+            detected = np.stack([d.detected for d in candidates])
+            native.candidate_detected = candidates_apart(native.candidate_uv, detected, native.uv, native.detected)
+        t_detection += time.perf_counter() - t0
         return native, t_network, t_detection
 
     def detect_heatmaps(self, heatmaps: list[torch.Tensor], threshold: float = DetectionConfig.threshold,

@@ -21,7 +21,7 @@ from PIL import Image
 
 from sldstar.geometry import project, scale_intrinsics
 from sldstar.io_utils import atomic_path
-from sldstar.localization.detections import DetectionConfig, detection_weights
+from sldstar.localization.detections import DetectionConfig, match_weights
 from sldstar.localization.ensemble import Ensemble, find_ensemble_dir
 from sldstar.localization.settings import resolve_settings
 from sldstar.localization.solver import SolverConfig, solve_pose
@@ -31,9 +31,10 @@ from sldstar.localization.solver import SolverConfig, solve_pose
 class LocalizationResult:
     """Pose of one query image (cam_from_world, metres) and what produced it.
 
-    uv (D, 2) detections in the pixels of the image passed in; landmark_ids (D,) their global ids;
-    xyz (D, 3) their world coordinates;
-    weights (D,) v^e; inliers (D,) bool; timings in seconds: network, detection, solver.
+    uv (D, 2) the matches in the pixels of the image passed in: the detections, then any candidates across input
+    scales (``solver.candidate_scales``; a landmark then appears more than once); landmark_ids (D,) their global
+    ids; xyz (D, 3) their world coordinates; weights (D,) v^e (candidates: times CANDIDATE_WEIGHT); inliers (D,)
+    bool; timings in seconds: network, detection, solver.
     """
 
     success: bool
@@ -103,7 +104,7 @@ class Localizer:
 
     def __init__(self, ensemble: Ensemble, solver: SolverConfig | None = None, detection_threshold: float | None = None,
                  window: int | None = None, detection_method: str | None = None, inference: str = "sequential",
-                 refine_scales=None):
+                 refine_scales=None, candidate_scales=None):
         self.ensemble = ensemble
         self.solver = solver or SolverConfig()
         self.solver.validate()
@@ -112,10 +113,11 @@ class Localizer:
             threshold=base.threshold if detection_threshold is None else detection_threshold,
             window=base.window if window is None else window,
             method=base.method if detection_method is None else detection_method,
-            refine_scales=base.refine_scales if refine_scales is None else refine_scales)
+            refine_scales=base.refine_scales if refine_scales is None else refine_scales,
+            candidate_scales=base.candidate_scales if candidate_scales is None else candidate_scales)
         detection.validate()
         self.detection = {"threshold": detection.threshold, "window": detection.window, "method": detection.method,
-                          "refine_scales": detection.refine_scales}
+                          "refine_scales": detection.refine_scales, "candidate_scales": detection.candidate_scales}
         self.inference = inference
 
     @classmethod
@@ -125,12 +127,12 @@ class Localizer:
         (sldstar.localization.settings), on the landmark points it was evaluated with (``landmarks``: the SfM
         points, or re-triangulated ones, computed from the scene's train images if no evaluation wrote them yet).
         ``overrides`` replace single settings: ``detection_threshold``, ``window``, ``detection_method``,
-        ``refine_scales``, ``inference``, and ``solver`` (a SolverConfig replaces the run's
+        ``refine_scales``, ``candidate_scales``, ``inference``, and ``solver`` (a SolverConfig replaces the run's
         solver, a dict of SolverConfig fields changes those fields only). ``runtime`` / ``precision``: who
         runs the networks (torch | onnxruntime | openvino; float32 | bfloat16 | int8, sldstar.localization.runtime);
         an exported runtime exports each member once, on first use."""
         unknown = sorted(set(overrides) - {"solver", "detection_threshold", "window", "detection_method",
-                                           "refine_scales", "inference"})
+                                           "refine_scales", "candidate_scales", "inference"})
         if unknown:
             raise TypeError(f"Localizer.from_run got unknown setting(s) {unknown}")
         solver = overrides.pop("solver", None)
@@ -139,6 +141,7 @@ class Localizer:
         kwargs = {"solver": solver if isinstance(solver, SolverConfig) else settings.solver,
                   "detection_threshold": settings.detection.threshold, "window": settings.detection.window,
                   "detection_method": settings.detection.method, "refine_scales": settings.detection.refine_scales,
+                  "candidate_scales": settings.detection.candidate_scales,
                   "inference": settings.inference, **overrides}
         ensemble_dir = find_ensemble_dir(run_dir)
         ensemble = Ensemble.from_dir(ensemble_dir, device, runtime, precision)
@@ -164,11 +167,11 @@ class Localizer:
 
     def _network_inputs(self, image_HW3: np.ndarray, K: np.ndarray):
         """Stretch to the training input size (PIL bilinear, as in training) and to each refinement scale's
-        (``Ensemble.input_sizes``); K scaled per axis to the first."""
+        and candidate scale's (``Ensemble.input_sizes``); K scaled per axis to the first."""
         height, width = image_HW3.shape[:2]
         img = Image.fromarray(np.asarray(image_HW3, dtype=np.uint8))
         inputs = []
-        for size in self.ensemble.input_sizes(self.detection["refine_scales"]):
+        for size in self.ensemble.input_sizes(self.detection["refine_scales"], self.detection["candidate_scales"]):
             resized = img if img.size == size else img.resize(size, resample=Image.BILINEAR)
             inputs.append(torch.from_numpy(np.asarray(resized)).permute(2, 0, 1)[None].float().div(255.0))
         sx, sy = self.ensemble.image_size[0] / width, self.ensemble.image_size[1] / height
@@ -186,16 +189,16 @@ class Localizer:
         inputs, K_net, (sx, sy) = self._network_inputs(image_HW3, K)
         d = self.detection
         det, t_network, t_detection = self.ensemble.detect_at_sizes(inputs, self.inference, d["threshold"],
-                                                                    d["window"], d["method"])
+                                                                    d["window"], d["method"], d["refine_scales"],
+                                                                    d["candidate_scales"])
         t2 = time.perf_counter()
-        mask = det.detected[0]
-        uv_net = det.uv[0][mask].astype(np.float64)
-        weights = detection_weights(det.peak[0][mask].astype(np.float64), self.solver.weight_exponent)
-        res = solve_pose(uv_net, self.ensemble.landmarks_xyz[mask], K_net, weights, self.solver)
+        columns, uv_net, peak, candidate = det.matches(0)
+        weights = match_weights(peak, candidate, self.solver.weight_exponent)
+        res = solve_pose(uv_net, self.ensemble.landmarks_xyz[columns], K_net, weights, self.solver, groups_D=columns)
         t3 = time.perf_counter()
         uv = uv_net / np.array([sx, sy])
-        return LocalizationResult(res.success, res.R, res.t, uv, det.landmark_ids[mask],
-                                  self.ensemble.landmarks_xyz[mask], weights, res.inliers,
+        return LocalizationResult(res.success, res.R, res.t, uv, det.landmark_ids[columns],
+                                  self.ensemble.landmarks_xyz[columns], weights, res.inliers,
                                   res.reason, {"network": t_network, "detection": t_detection, "solver": t3 - t2})
 
     def draw(self, image_HW3: np.ndarray, K: np.ndarray, result: LocalizationResult, out_path: str | Path,
@@ -223,7 +226,7 @@ class Localizer:
                    edgecolors="lime", lw=1.2)
         ax.scatter(result.uv[~inl, 0], result.uv[~inl, 1], s=size[~inl] if np.ndim(size) else size,
                    facecolors="none", edgecolors="red", lw=1.2)
-        ax.set_title(f"{len(result.uv)} detections, {int(inl.sum())} inliers, "
+        ax.set_title(f"{len(result.uv)} matches, {int(inl.sum())} inliers, "
                      f"{'ok' if result.success else 'failed: ' + result.reason}", fontsize=8)
         ax.axis("off")
         out_path = Path(out_path)

@@ -41,7 +41,7 @@ from sldstar.localization.solver import SolverConfig
 SETTINGS_FILE = "evaluation.json"
 #: The solver group's keys that configure the detection (DetectionConfig), not the pose solver (SolverConfig).
 DETECTION_KEYS = {"detection_threshold": "threshold", "window": "window", "detection_method": "method",
-                  "refine_scales": "refine_scales"}
+                  "refine_scales": "refine_scales", "candidate_scales": "candidate_scales"}
 TOP_KEYS = ("split", "inference", "max_images", "landmarks", "solver")
 #: Where the localizer takes each landmark's 3D point: the SfM point its network was trained on, or the point
 #: re-triangulated from the ensemble's own detections in the train images (sldstar.landmarks.retriangulation).
@@ -91,7 +91,8 @@ class EvaluationSettings:
     def solver_group(self) -> dict:
         """The settings of the ``solver`` config group, flat (detection keys first)."""
         detection = {key: getattr(self.detection, name) for key, name in DETECTION_KEYS.items()}
-        detection["refine_scales"] = [float(f) for f in detection["refine_scales"]]  # YAML / JSON lists
+        for key in ("refine_scales", "candidate_scales"):
+            detection[key] = [float(f) for f in detection[key]]  # YAML / JSON lists
         return {**detection, **dataclasses.asdict(self.solver)}
 
     def to_dict(self) -> dict:

@@ -21,6 +21,11 @@ settle on a wrong pose when the highest-weighted detections are confident false 
 (a repeated structure seen from where no training camera stood): its progressive sampling stops before it draws
 from the lower-weighted true detections, whatever the iteration budget. A second, uniform run samples those too.
 
+``groups`` (not in the paper): matches of one landmark at several image positions (the candidates across input
+scales, sldstar.localization.detections) share a group; the inliers keep at most one match a group, the one the
+pose reprojects best, so that the refinement and the inlier count see each landmark once whichever of its
+positions RANSAC agreed with.
+
 ``method="official"`` runs the official 3dv24 baseline instead (weighted-sampling P3P RANSAC in bearing
 space + scipy refinement, :mod:`sldstar.localization.p3p_official`). ``method="poselib"`` uses
 PoseLib's LO-RANSAC with progressive sampling when the optional ``poselib`` package is installed.
@@ -422,7 +427,21 @@ def _validate_inputs(uv_D2, xyz_D3, K, weights_D):
     return uv, xyz, K, w
 
 
-def solve_pose(uv_D2, xyz_D3, K, weights_D, cfg: SolverConfig | None = None) -> PoseResult:
+def one_per_group(errors_D: np.ndarray, mask_D: np.ndarray, groups_D: np.ndarray | None) -> np.ndarray:
+    """``mask_D`` (D,) bool with at most one match of each group kept: the smallest of ``errors_D`` (D,) among the
+    group's masked matches (the first on ties). ``groups_D`` (D,) int, or None for every match its own group."""
+    if groups_D is None:
+        return mask_D
+    index = np.flatnonzero(mask_D)
+    by_group = index[np.lexsort((errors_D[index], groups_D[index]))]  # each group's smallest error first
+    first = np.ones(len(by_group), bool)
+    first[1:] = groups_D[by_group][1:] != groups_D[by_group][:-1]
+    kept = np.zeros_like(mask_D)
+    kept[by_group[first]] = True
+    return kept
+
+
+def solve_pose(uv_D2, xyz_D3, K, weights_D, cfg: SolverConfig | None = None, groups_D=None) -> PoseResult:
     """Camera pose from D 2D-3D matches with detection scores.
 
     Args:
@@ -433,6 +452,8 @@ def solve_pose(uv_D2, xyz_D3, K, weights_D, cfg: SolverConfig | None = None) -> 
             ``detection_weights(peak, cfg.weight_exponent)``; they set the PROSAC order (highest first)
             and weight the refinement.
         cfg: solver settings (defaults: PROSAC, 4 px, e = 2, Huber refinement).
+        groups_D: (D,) int, the landmark of each match where a landmark has several (module docstring); None:
+            every match its own landmark. The "official" method ignores it.
 
     Returns:
         A :class:`PoseResult`; failures have ``success=False`` and a ``reason`` (never an exception for
@@ -442,6 +463,11 @@ def solve_pose(uv_D2, xyz_D3, K, weights_D, cfg: SolverConfig | None = None) -> 
     cfg.validate()
     uv, xyz, K, all_weights = _validate_inputs(uv_D2, xyz_D3, K, weights_D)
     num = len(uv)
+    if groups_D is not None:
+        groups_D = np.asarray(groups_D)
+        if groups_D.shape != (num,) or not np.issubdtype(groups_D.dtype, np.integer):
+            raise SolverInputError(f"groups_D must be ({num},) integers, one per match; got {groups_D.dtype} "
+                                   f"{groups_D.shape}")
     finite = np.isfinite(uv).all(1) & np.isfinite(xyz).all(1) & np.isfinite(all_weights)
     usable = np.flatnonzero(finite)
     if len(usable) < cfg.min_detections:
@@ -453,6 +479,7 @@ def solve_pose(uv_D2, xyz_D3, K, weights_D, cfg: SolverConfig | None = None) -> 
     by_weight = np.argsort(-usable_weights, kind="stable")
     order, weights = usable[by_weight], usable_weights[by_weight]
     uv_s, xyz_s = uv[order], xyz[order]
+    groups_s = None if groups_D is None else groups_D[order]
     degenerate = _is_degenerate(uv_s, xyz_s)
     if degenerate:
         return _failure(num, degenerate)
@@ -463,7 +490,7 @@ def solve_pose(uv_D2, xyz_D3, K, weights_D, cfg: SolverConfig | None = None) -> 
         if cfg.method == "official":
             R, t, inliers_s = _solve_official(uv_s, xyz_s, K, weights, cfg, timings)
         else:
-            R, t, inliers_s = _estimate_and_refine(uv_s, xyz_s, K, weights, threshold, cfg, timings)
+            R, t, inliers_s = _estimate_and_refine(uv_s, xyz_s, K, weights, threshold, cfg, timings, groups_s)
     except _SolverFailure as failure:
         return _failure(num, str(failure), timings)
 
@@ -478,7 +505,7 @@ def solve_pose(uv_D2, xyz_D3, K, weights_D, cfg: SolverConfig | None = None) -> 
 
 
 def _estimate_and_refine(uv: np.ndarray, xyz: np.ndarray, K: np.ndarray, weights: np.ndarray, threshold: float,
-                         cfg: SolverConfig, timings: dict):
+                         cfg: SolverConfig, timings: dict, groups: np.ndarray | None = None):
     """One robust estimation per sampler of ``cfg.ransac_samplers``, each refined; the pose with the most inliers
     (ties: the larger sum of inlier weights, then the earlier sampler). Adds to ``timings``; raises _SolverFailure
     with the first sampler's reason when none finds a pose."""
@@ -495,9 +522,10 @@ def _estimate_and_refine(uv: np.ndarray, xyz: np.ndarray, K: np.ndarray, weights
             timings["ransac"] += time.perf_counter() - start
         start = time.perf_counter()
         if cfg.refine:
-            R, t, inliers = _refine_reselecting(R, t, uv, xyz, K, weights, inliers, threshold, cfg)
+            R, t, inliers = _refine_reselecting(R, t, uv, xyz, K, weights, inliers, threshold, cfg, groups)
         else:
-            inliers = reprojection_errors(R, t, uv, xyz, K) < threshold
+            errors = reprojection_errors(R, t, uv, xyz, K)
+            inliers = one_per_group(errors, errors < threshold, groups)
         timings["refine"] += time.perf_counter() - start
         score = (int(inliers.sum()), float(weights[inliers].sum()))
         if best_score is None or score > best_score:
@@ -508,21 +536,28 @@ def _estimate_and_refine(uv: np.ndarray, xyz: np.ndarray, K: np.ndarray, weights
 
 
 def _refine_reselecting(R: np.ndarray, t: np.ndarray, uv: np.ndarray, xyz: np.ndarray, K: np.ndarray,
-                        weights: np.ndarray, inliers: np.ndarray, threshold: float, cfg: SolverConfig):
+                        weights: np.ndarray, inliers: np.ndarray, threshold: float, cfg: SolverConfig,
+                        groups: np.ndarray | None = None):
     """Refine the RANSAC pose, re-selecting its inliers (errors below f x ``threshold`` pixels for each f of
-    ``cfg.refine_threshold_factors``, then below ``threshold`` until they stop changing). Returns (R, t, inliers)."""
+    ``cfg.refine_threshold_factors``, then below ``threshold`` until they stop changing), one a group
+    (:func:`one_per_group`). Returns (R, t, inliers)."""
     def refine(R_, t_, mask):
         return refine_pose_weighted(R_, t_, uv, xyz, K, weights, mask, cfg.refine_loss, cfg.refine_scale_px,
                                     cfg.refine_iterations)
 
+    def below(R_, t_, px):
+        errors = reprojection_errors(R_, t_, uv, xyz, K)
+        return one_per_group(errors, errors < px, groups)
+
+    inliers = one_per_group(reprojection_errors(R, t, uv, xyz, K), inliers, groups)
     for factor in cfg.refine_threshold_factors:
-        R, t = refine(R, t, reprojection_errors(R, t, uv, xyz, K) < factor * threshold)
+        R, t = refine(R, t, below(R, t, factor * threshold))
     if len(cfg.refine_threshold_factors):
-        inliers = reprojection_errors(R, t, uv, xyz, K) < threshold
+        inliers = below(R, t, threshold)
     for _ in range(MAX_REFINE_ROUNDS):
         R, t = refine(R, t, inliers)
         # The minimal-sample pose can miss true inliers; the refined pose finds them again.
-        updated = reprojection_errors(R, t, uv, xyz, K) < threshold
+        updated = below(R, t, threshold)
         stable = np.array_equal(updated, inliers)
         inliers = updated
         if stable:

@@ -51,8 +51,8 @@ from sldstar.evaluation.view_coverage import write_view_coverage
 from sldstar.geometry import matrix_to_quat_wxyz, project
 from sldstar.io_utils import array_hash, atomic_path, atomic_write_text, config_hash, zip_problem
 from sldstar.landmarks import retriangulation
-from sldstar.localization.detections import detection_weights
-from sldstar.localization.ensemble import ENSEMBLE_POINTER, Ensemble, find_ensemble_dir
+from sldstar.localization.detections import match_weights
+from sldstar.localization.ensemble import ENSEMBLE_POINTER, Ensemble, find_ensemble_dir, image_matches
 from sldstar.localization.settings import DETECTION_KEYS, TOP_KEYS, EvaluationSettings, resolve_settings
 from sldstar.localization.solver import solve_pose
 from sldstar.pipelines.artifacts import DIGESTS_FILE, FileDigests, plain_config
@@ -83,7 +83,9 @@ RETRIANGULATION_SPLIT = "train"  # the posed mapping images the landmarks are re
 def predict(ensemble, ensemble_dir: Path, scene, frame_ids: np.ndarray, detection: dict, inference: str,
             downsample: int, use_cache: bool = True, progress: bool = True) -> dict:
     """Detections of the ensemble on the given frames (cached). ``detection``: the solver group's detection keys.
-    Returns arrays peak (n,N), uv (n,N,2), detected (n,N), K (n,3,3) at network resolution, and time_decode /
+    Returns arrays peak (n,N), uv (n,N,2), detected (n,N), K (n,3,3) at network resolution, the candidates across
+    input scales candidate_peak (n,C,N), candidate_uv (n,C,N,2), candidate_detected (n,C,N) (C = 0 without
+    ``candidate_scales``), and time_decode /
     time_network / time_detection (k,) in seconds for the first k frames: k = n when the networks ran,
     k = RETIME_IMAGES when the detections came from the cache.
 
@@ -91,7 +93,9 @@ def predict(ensemble, ensemble_dir: Path, scene, frame_ids: np.ndarray, detectio
     whenever the cache was written (another process, maybe a busy machine), and a sweep's time axis must compare
     jobs measured under the same conditions."""
     cache = predictions_cache(ensemble, ensemble_dir, scene, frame_ids, detection, downsample)
-    out = _read_predictions(cache, len(frame_ids), len(ensemble.landmark_ids)) if use_cache else None
+    num_candidates = len(detection.get("candidate_scales") or ())
+    out = (_read_predictions(cache, len(frame_ids), len(ensemble.landmark_ids), num_candidates) if use_cache
+           else None)
     if out is not None:
         timed = _run_networks(ensemble, scene, frame_ids[:RETIME_IMAGES], detection, inference, downsample,
                               progress=False)
@@ -101,6 +105,8 @@ def predict(ensemble, ensemble_dir: Path, scene, frame_ids: np.ndarray, detectio
     out = _run_networks(ensemble, scene, frame_ids, detection, inference, downsample, progress)
     with atomic_path(cache) as tmp:  # detections only: a cached run re-times itself
         np.savez(tmp, **{k: v for k, v in out.items() if not k.startswith("time_")})
+    if not num_candidates:
+        out.update(_no_candidates(len(frame_ids), len(ensemble.landmark_ids)))
     out["cached"] = False
     return out
 
@@ -123,14 +129,15 @@ def predictions_cache(ensemble, ensemble_dir: Path, scene, frame_ids: np.ndarray
 
 
 def detection_settings(settings: EvaluationSettings, refine: bool = True) -> dict:
-    """The solver group's detection keys, the key of the predictions cache. ``refine_scales`` is left out where it
-    is empty (so caches written before the key stay valid) and for ``refine=False``: the re-triangulation detects
-    at the native input only, as measured (docs/cpu_training.md, "Refinement across input scales"), and at a
-    fifth of the network time on the train images."""
+    """The solver group's detection keys, the key of the predictions cache. ``refine_scales`` and
+    ``candidate_scales`` are left out where they are empty (so caches written before the keys stay valid) and for
+    ``refine=False``: the re-triangulation detects at the native input only, as measured (docs/cpu_training.md,
+    "Refinement across input scales"), and at a fifth of the network time on the train images."""
     group = settings.solver_group()
     detection = {k: group[k] for k in DETECTION_KEYS}
-    if not refine or not detection["refine_scales"]:
-        del detection["refine_scales"]
+    for key in ("refine_scales", "candidate_scales"):
+        if not refine or not detection[key]:
+            del detection[key]
     return detection
 
 
@@ -185,11 +192,19 @@ def landmark_positions(ensemble, ensemble_dir: Path, scene, settings: Evaluation
 
 
 PREDICTION_SHAPES = {"peak": ("n", "N"), "uv": ("n", "N", 2), "detected": ("n", "N"), "K": ("n", 3, 3)}
+#: The candidates across input scales, kept only by caches of a ``candidate_scales`` run.
+CANDIDATE_SHAPES = {"candidate_peak": ("n", "C", "N"), "candidate_uv": ("n", "C", "N", 2),
+                    "candidate_detected": ("n", "C", "N")}
 
 
-def _read_predictions(cache: Path, n: int, N: int) -> dict | None:
-    """The cached detections of ``n`` frames x ``N`` landmarks, verified; None (with a warning naming the file and
-    what is wrong) when there is none or it cannot be used, so that it is rebuilt."""
+def _no_candidates(n: int, N: int) -> dict:
+    return {"candidate_peak": np.zeros((n, 0, N), np.float32), "candidate_uv": np.zeros((n, 0, N, 2), np.float32),
+            "candidate_detected": np.zeros((n, 0, N), bool)}
+
+
+def _read_predictions(cache: Path, n: int, N: int, C: int = 0) -> dict | None:
+    """The cached detections of ``n`` frames x ``N`` landmarks (and ``C`` candidate scales), verified; None (with
+    a warning naming the file and what is wrong) when there is none or it cannot be used, so that it is rebuilt."""
     if not cache.exists():
         return None
     problem = zip_problem(cache)
@@ -201,8 +216,10 @@ def _read_predictions(cache: Path, n: int, N: int) -> dict | None:
         except (OSError, ValueError, EOFError) as err:
             problem = f"unreadable ({err})"
     if out is not None:
-        sizes = {"n": n, "N": N}
-        for name, dims in PREDICTION_SHAPES.items():
+        sizes = {"n": n, "N": N, "C": C}
+        if not C:
+            out.update(_no_candidates(n, N))
+        for name, dims in {**PREDICTION_SHAPES, **(CANDIDATE_SHAPES if C else {})}.items():
             expected = tuple(sizes.get(d, d) for d in dims)
             if name not in out:
                 problem = f"has no array {name!r}"
@@ -221,10 +238,16 @@ def _run_networks(ensemble, scene, frame_ids: np.ndarray, detection: dict, infer
     """Decode each frame, run the ensemble and the heatmap detection on it, timing each step (the arrays of
     predict)."""
     n, N = len(frame_ids), len(ensemble.landmark_ids)
+    refine_scales, candidate_scales = detection.get("refine_scales") or (), detection.get("candidate_scales") or ()
+    C = len(candidate_scales)
     out = {"peak": np.zeros((n, N), np.float32), "uv": np.zeros((n, N, 2), np.float32),
            "detected": np.zeros((n, N), bool), "K": np.zeros((n, 3, 3)), "time_decode": np.zeros(n),
            "time_network": np.zeros(n), "time_detection": np.zeros(n)}
-    sizes = ensemble.input_sizes(detection.get("refine_scales") or ())
+    if C:
+        out.update({"candidate_peak": np.zeros((n, C, N), np.float32),
+                    "candidate_uv": np.zeros((n, C, N, 2), np.float32),
+                    "candidate_detected": np.zeros((n, C, N), bool)})
+    sizes = ensemble.input_sizes(refine_scales, candidate_scales)
     for row, j in enumerate(tqdm(frame_ids, desc="localize: networks", disable=not progress)):
         frame = scene.frames[j]
         K, size = image_cache.training_intrinsics(frame, downsample)
@@ -237,8 +260,12 @@ def _run_networks(ensemble, scene, frame_ids: np.ndarray, detection: dict, infer
                   .permute(2, 0, 1)[None].float().div(255.0) for s in sizes]
         t_decoded = time.perf_counter()
         det, t_network, t_detection = ensemble.detect_at_sizes(inputs, inference, detection["detection_threshold"],
-                                                               detection["window"], detection["detection_method"])
+                                                               detection["window"], detection["detection_method"],
+                                                               refine_scales, candidate_scales)
         out["peak"][row], out["uv"][row], out["detected"][row] = det.peak[0], det.uv[0], det.detected[0]
+        if C:
+            out["candidate_peak"][row], out["candidate_uv"][row] = det.candidate_peak[:, 0], det.candidate_uv[:, 0]
+            out["candidate_detected"][row] = det.candidate_detected[:, 0]
         out["K"][row], out["time_decode"][row] = K, t_decoded - t_start
         out["time_network"][row], out["time_detection"][row] = t_network, t_detection
     return out
@@ -279,16 +306,22 @@ def evaluate_ensemble(run_dir, settings: EvaluationSettings | dict | None = None
     R_est, t_est = np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan)
     success = np.zeros(n, bool)
     num_det, num_inl, t_solve = np.zeros(n, int), np.zeros(n, int), np.zeros(n)
+    num_matches, num_candidates, candidate_inliers = np.zeros(n, int), np.zeros(n, int), np.zeros(n, int)
     det_uv, det_gt_uv, det_cam, det_K, det_ids, det_visible, det_in_view = [], [], [], [], [], [], []
     for row, j in enumerate(frame_ids):
         frame = scene.frames[j]
         mask = pred["detected"][row]
-        uv, xyz, peak = pred["uv"][row][mask].astype(np.float64), xyz_all[mask], pred["peak"][row][mask]
+        uv, xyz = pred["uv"][row][mask].astype(np.float64), xyz_all[mask]
         num_det[row] = mask.sum()
+        columns, match_uv, match_peak, candidate = image_matches(
+            pred["peak"][row], pred["uv"][row], mask, pred["candidate_peak"][row], pred["candidate_uv"][row],
+            pred["candidate_detected"][row])
         t0 = time.perf_counter()
-        res = solve_pose(uv, xyz, pred["K"][row], detection_weights(peak, cfg.weight_exponent), cfg)
+        res = solve_pose(match_uv, xyz_all[columns], pred["K"][row],
+                         match_weights(match_peak, candidate, cfg.weight_exponent), cfg, groups_D=columns)
         t_solve[row] = time.perf_counter() - t0
-        success[row], num_inl[row] = res.success, res.num_inliers
+        success[row], num_inl[row], num_matches[row] = res.success, res.num_inliers, len(columns)
+        num_candidates[row], candidate_inliers[row] = candidate.sum(), (res.inliers & candidate).sum()
         if res.success:
             R_est[row], t_est[row] = res.R, res.t
         gt_uv, z = project(xyz, frame.R, frame.t, pred["K"][row])
@@ -308,6 +341,9 @@ def evaluate_ensemble(run_dir, settings: EvaluationSettings | dict | None = None
                                      np.concatenate(det_in_view)))
     metrics["visible_landmarks_per_image"] = (float(truly_visible.sum(0).mean()) if truly_visible is not None
                                               else float("nan"))
+    # the candidates across input scales (solver.candidate_scales) given to the solver, and those among its inliers
+    metrics["candidates_per_image"] = float(num_candidates.mean())
+    metrics["candidate_inliers_per_image"] = float(candidate_inliers.mean())
     peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     ckpt_mb = sum(p.stat().st_size for p in ensemble_dir.glob("member_*/best.ckpt")) / 2**20
     metrics.update({
@@ -334,7 +370,7 @@ def evaluate_ensemble(run_dir, settings: EvaluationSettings | dict | None = None
         "ensemble_dir": str(ensemble_dir),
     })
     write_evaluation(out_dir, metrics, [scene.image_names[j] for j in frame_ids], success, rot_err, trans_err,
-                     num_det, num_inl, R_est, t_est)
+                     num_matches, num_inl, R_est, t_est)
     settings.write(out_dir)
     if out_dir.resolve() != ensemble_dir.resolve():
         atomic_write_text(out_dir / ENSEMBLE_POINTER, f"{ensemble_dir}\n")

@@ -437,7 +437,8 @@ def _solver(c: _Checker, solver) -> None:
 
     solver = solver if isinstance(solver, dict) else {}
     detection = {"detection_threshold": number(), "detection_method": choice(DETECTION_METHODS),
-                 "window": integer(1), "refine_scales": list_of(number(0, lo_open=True))}
+                 "window": integer(1), "refine_scales": list_of(number(0, lo_open=True)),
+                 "candidate_scales": list_of(number(0, lo_open=True))}
     c.dataclass("solver", SolverConfig, solver, extra=detection)
     window = solver.get("window")
     # only the window methods read the window (the CPU experiments' quadratic peaks do not)
