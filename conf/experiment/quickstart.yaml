@@ -31,9 +31,9 @@ solver:
   ransac_samplers: [prosac, uniform]
   # where the networks at 0.75, 1.25 or 1.5 times the input size put a landmark elsewhere than the native input (or
   # find one it misses), that position joins the matches as a further candidate, at half the weight, and RANSAC keeps
-  # what agrees with the pose (not in the paper; sldstar.localization.detections, "Candidates across input scales"):
-  # on the far val sessions of seeds 9 / 8 / 14 / 15 (the 20-epoch trainings) 145 / 290 / 375 summed points within
-  # 1 / 2 / 5 cm-deg against 140 / 267.5 / 367.5, on cpu_reference's default val sessions of seeds 9 / 8 / 11 / 12
-  # 277.5 / 357.5 / 392.5 against 285 / 360 / 385; the network time of a query image 1.1 times the refinement's
-  # (docs/cpu_training.md, "Candidates across input scales")
+  # what agrees with the pose, one match a landmark (not in the paper; sldstar.localization.detections, "Candidates
+  # across input scales"): on the far val sessions of seeds 9 / 8 / 14 / 15 (the 20-epoch trainings) 155 / 277.5 /
+  # 377.5 summed points within 1 / 2 / 5 cm-deg against 140 / 267.5 / 367.5, on cpu_reference's default val sessions
+  # of seeds 9 / 8 / 11 / 12 290 / 367.5 / 397.5 against 285 / 360 / 385; the 0.75 input adds about 0.1 s to the
+  # 1.3-1.5 s of network time a query image here (docs/cpu_training.md, "Candidates across input scales")
   candidate_scales: [0.75, 1.25, 1.5]

@@ -37,10 +37,11 @@ Candidates across input scales (``solver.candidate_scales``, not in the paper): 
 scale puts a landmark's peak elsewhere (more than REFINE_RADIUS_PX from the landmark's native detection and from the
 candidates of the scales before it) or detects a landmark the native input misses, that position joins the matches
 as a further candidate of the landmark (:func:`candidates_apart`), weighted CANDIDATE_WEIGHT times its w = v^e, and
-the pose solver's RANSAC keeps whichever agrees with the pose. Far from the training views the right scale of a
-landmark's appearance is not the native one: no rule on the peaks picks the right candidate (the landmarks that
-two scales agree on are as often wrong as right), the geometry does. Chosen on the far val sessions of four seeds
-(docs/cpu_training.md, "Candidates across input scales").
+the pose solver's RANSAC keeps whichever agrees with the pose (its inliers hold at most one match a landmark, the
+one the pose reprojects best: ``solve_pose(..., groups_D)``). Far from the training views the right scale of a
+landmark's appearance is not always the native one, and no rule on the peaks picks the right candidate (landmarks
+the native input misses and two other scales agree on are mostly wrong); the geometry does. Chosen on eight val
+sessions, four of them far from the training views (docs/cpu_training.md, "Candidates across input scales").
 """
 
 from __future__ import annotations
@@ -62,7 +63,8 @@ _OFFICIAL_CENTROID_EPS = 1e-4
 REFINE_RADIUS_PX = 4.0
 
 #: Factor on the weights w = v^e of the candidates across input scales: after the native detections in PROSAC's
-#: order, and less in the refinement (0.25 and 0.5 measured alike on the far val sessions, 1.0 lost at 1-2 cm).
+#: order, and less in the refinement (0.25 and 0.5 measured alike on the far val sessions, 1.0 lost at 1-2 cm;
+#: a throw-away diagnostic, before the one-match-a-landmark rule).
 CANDIDATE_WEIGHT = 0.5
 
 
