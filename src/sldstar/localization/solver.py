@@ -549,7 +549,8 @@ def _refine_reselecting(R: np.ndarray, t: np.ndarray, uv: np.ndarray, xyz: np.nd
         errors = reprojection_errors(R_, t_, uv, xyz, K)
         return one_per_group(errors, errors < px, groups)
 
-    inliers = one_per_group(reprojection_errors(R, t, uv, xyz, K), inliers, groups)
+    if groups is not None:  # RANSAC counted every match; the refinement sees each group once
+        inliers = one_per_group(reprojection_errors(R, t, uv, xyz, K), inliers, groups)
     for factor in cfg.refine_threshold_factors:
         R, t = refine(R, t, below(R, t, factor * threshold))
     if len(cfg.refine_threshold_factors):

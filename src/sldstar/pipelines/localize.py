@@ -105,8 +105,6 @@ def predict(ensemble, ensemble_dir: Path, scene, frame_ids: np.ndarray, detectio
     out = _run_networks(ensemble, scene, frame_ids, detection, inference, downsample, progress)
     with atomic_path(cache) as tmp:  # detections only: a cached run re-times itself
         np.savez(tmp, **{k: v for k, v in out.items() if not k.startswith("time_")})
-    if not num_candidates:
-        out.update(_no_candidates(len(frame_ids), len(ensemble.landmark_ids)))
     out["cached"] = False
     return out
 
@@ -192,14 +190,15 @@ def landmark_positions(ensemble, ensemble_dir: Path, scene, settings: Evaluation
 
 
 PREDICTION_SHAPES = {"peak": ("n", "N"), "uv": ("n", "N", 2), "detected": ("n", "N"), "K": ("n", 3, 3)}
-#: The candidates across input scales, kept only by caches of a ``candidate_scales`` run.
+#: The candidates across input scales (C = 0 without ``candidate_scales``; caches written before the key lack them).
 CANDIDATE_SHAPES = {"candidate_peak": ("n", "C", "N"), "candidate_uv": ("n", "C", "N", 2),
                     "candidate_detected": ("n", "C", "N")}
 
 
-def _no_candidates(n: int, N: int) -> dict:
-    return {"candidate_peak": np.zeros((n, 0, N), np.float32), "candidate_uv": np.zeros((n, 0, N, 2), np.float32),
-            "candidate_detected": np.zeros((n, 0, N), bool)}
+def _candidate_arrays(n: int, C: int, N: int) -> dict:
+    """Zeroed candidate arrays of CANDIDATE_SHAPES for n frames, C candidate scales, N landmarks."""
+    return {"candidate_peak": np.zeros((n, C, N), np.float32), "candidate_uv": np.zeros((n, C, N, 2), np.float32),
+            "candidate_detected": np.zeros((n, C, N), bool)}
 
 
 def _read_predictions(cache: Path, n: int, N: int, C: int = 0) -> dict | None:
@@ -217,9 +216,9 @@ def _read_predictions(cache: Path, n: int, N: int, C: int = 0) -> dict | None:
             problem = f"unreadable ({err})"
     if out is not None:
         sizes = {"n": n, "N": N, "C": C}
-        if not C:
-            out.update(_no_candidates(n, N))
-        for name, dims in {**PREDICTION_SHAPES, **(CANDIDATE_SHAPES if C else {})}.items():
+        if not C:  # nothing to read: a cache of a run without candidate scales, maybe written before the key
+            out.update(_candidate_arrays(n, 0, N))
+        for name, dims in {**PREDICTION_SHAPES, **CANDIDATE_SHAPES}.items():
             expected = tuple(sizes.get(d, d) for d in dims)
             if name not in out:
                 problem = f"has no array {name!r}"
@@ -242,11 +241,7 @@ def _run_networks(ensemble, scene, frame_ids: np.ndarray, detection: dict, infer
     C = len(candidate_scales)
     out = {"peak": np.zeros((n, N), np.float32), "uv": np.zeros((n, N, 2), np.float32),
            "detected": np.zeros((n, N), bool), "K": np.zeros((n, 3, 3)), "time_decode": np.zeros(n),
-           "time_network": np.zeros(n), "time_detection": np.zeros(n)}
-    if C:
-        out.update({"candidate_peak": np.zeros((n, C, N), np.float32),
-                    "candidate_uv": np.zeros((n, C, N, 2), np.float32),
-                    "candidate_detected": np.zeros((n, C, N), bool)})
+           "time_network": np.zeros(n), "time_detection": np.zeros(n), **_candidate_arrays(n, C, N)}
     sizes = ensemble.input_sizes(refine_scales, candidate_scales)
     for row, j in enumerate(tqdm(frame_ids, desc="localize: networks", disable=not progress)):
         frame = scene.frames[j]
@@ -263,9 +258,8 @@ def _run_networks(ensemble, scene, frame_ids: np.ndarray, detection: dict, infer
                                                                detection["window"], detection["detection_method"],
                                                                refine_scales, candidate_scales)
         out["peak"][row], out["uv"][row], out["detected"][row] = det.peak[0], det.uv[0], det.detected[0]
-        if C:
-            out["candidate_peak"][row], out["candidate_uv"][row] = det.candidate_peak[:, 0], det.candidate_uv[:, 0]
-            out["candidate_detected"][row] = det.candidate_detected[:, 0]
+        out["candidate_peak"][row], out["candidate_uv"][row] = det.candidate_peak[:, 0], det.candidate_uv[:, 0]
+        out["candidate_detected"][row] = det.candidate_detected[:, 0]
         out["K"][row], out["time_decode"][row] = K, t_decoded - t_start
         out["time_network"][row], out["time_detection"][row] = t_network, t_detection
     return out
